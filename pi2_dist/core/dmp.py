@@ -1,0 +1,152 @@
+"""Multi-DOF Dynamic Movement Primitives (Ijspeert/Schaal), the policy class PI² improves.
+
+Conventions, pinned (SPEC §2), per DOF with time constant ``τ``::
+
+    τ ż = α_z (β_z (goal − y) − z) + f        τ ẏ = z        τ ẋ = −α_x x,  x(0) = 1
+    f_t = g_tᵀ θ,   g_t = ψ(x_t) x_t / Σ_m ψ_m(x_t),   ψ_m(x) = exp(−½ D_m (x − c_m)²)
+
+- ``τ = 2 T`` for a movement of duration ``T``: the authors' MATLAB code runs its DMPs with the
+  rate ``0.5/T``. The phase then ends at ``x(T) = e^{−α_x/2} ≈ 0.016`` and the forcing is still
+  ~8 % of its start at 300 ms of a 0.5 s movement (with ``τ = T`` it would be 0.7 %, the pitfall of
+  SPEC §2). The position is within ~1.4 % of the goal at ``T`` and converges after it.
+- ``f`` is *not* multiplied by ``(goal − y0)`` (that slows the high-DOF arms, SPEC §2).
+- ``α_z = 25``, ``β_z = α_z/4``, ``α_x = α_z/3``; ``B`` kernels with centers evenly spaced in time
+  over ``[0, T]`` (``c_m = exp(−α_x t_m/τ)``) and widths ``D_m = (0.55 Δc_m)⁻²``.
+- Semi-implicit Euler at ``dt``: step ``t`` uses the phase and state at time ``t·dt``, and the
+  outputs ``y[t], yd[t], ydd[t]`` are the state at time ``(t+1)·dt``.
+
+θ is ``(D,B)``; :meth:`DMP.flatten`/:meth:`DMP.unflatten` give the flat vector behind it.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class Trajectory:
+    """DMP outputs, each ``(K,N,D)``: position, velocity, acceleration at times ``(t+1)·dt``."""
+
+    y: np.ndarray
+    yd: np.ndarray
+    ydd: np.ndarray
+
+
+class DMP:
+    def __init__(
+        self,
+        y0,
+        goal,
+        *,
+        n_basis: int = 10,
+        duration: float = 0.5,
+        dt: float = 0.01,
+        alpha_z: float = 25.0,
+        beta_z: float | None = None,
+        alpha_x: float | None = None,
+        tau: float | None = None,
+    ) -> None:
+        self.y0 = np.atleast_1d(np.asarray(y0, dtype=float))
+        self.goal = np.atleast_1d(np.asarray(goal, dtype=float))
+        if self.y0.shape != self.goal.shape or self.y0.ndim != 1:
+            raise ValueError(f"y0 and goal must be (D,) of equal shape, got {self.y0.shape} and {self.goal.shape}")
+        if n_basis < 2:
+            raise ValueError("a DMP needs at least 2 basis functions")
+        if duration <= 0 or dt <= 0:
+            raise ValueError("duration and dt must be positive")
+        self.n_dof = self.y0.shape[0]
+        self.n_basis = int(n_basis)
+        self.duration = float(duration)
+        self.dt = float(dt)
+        self.n_steps = int(round(duration / dt))
+        self.alpha_z = float(alpha_z)
+        self.beta_z = float(alpha_z / 4 if beta_z is None else beta_z)
+        self.alpha_x = float(alpha_z / 3 if alpha_x is None else alpha_x)
+        self.tau = float(2.0 * duration if tau is None else tau)
+        t_c = np.linspace(0.0, self.duration, self.n_basis)
+        self.centers = np.exp(-self.alpha_x * t_c / self.tau)
+        dc = np.diff(self.centers)
+        dc = np.append(dc, dc[-1])
+        self.widths = (0.55 * dc) ** -2
+        self.g, self.w = self.basis(self.n_steps)
+
+    # --- basis -------------------------------------------------------------------------------
+    def phase(self, n_steps: int) -> np.ndarray:
+        """Canonical state ``x_t`` at the start of each step, ``(n_steps,)`` (Euler, like the DMP)."""
+        x = np.empty(n_steps)
+        xt = 1.0
+        for t in range(n_steps):
+            x[t] = xt
+            xt = xt - self.alpha_x * xt / self.tau * self.dt
+        return x
+
+    def basis(self, n_steps: int) -> tuple[np.ndarray, np.ndarray]:
+        """``g (N,B)`` the phase-scaled normalized kernels and ``w (N,B)`` the raw activations ψ."""
+        x = self.phase(n_steps)
+        psi = np.exp(-0.5 * self.widths[None, :] * (x[:, None] - self.centers[None, :]) ** 2)
+        g = psi * x[:, None] / np.sum(psi, axis=1, keepdims=True)
+        return g, psi
+
+    @property
+    def most_active(self) -> np.ndarray:
+        """Index of the most active kernel at each step, ``(N,)`` (for basis noise)."""
+        return np.argmax(self.w, axis=1)
+
+    # --- θ as a flat vector ------------------------------------------------------------------
+    @property
+    def shape(self) -> tuple[int, int]:
+        return (self.n_dof, self.n_basis)
+
+    def flatten(self, theta: np.ndarray) -> np.ndarray:
+        return np.asarray(theta, dtype=float).reshape(self.n_dof * self.n_basis)
+
+    def unflatten(self, flat: np.ndarray) -> np.ndarray:
+        flat = np.asarray(flat, dtype=float)
+        if flat.size != self.n_dof * self.n_basis:
+            raise ValueError(f"expected {self.n_dof * self.n_basis} parameters, got {flat.size}")
+        return flat.reshape(self.n_dof, self.n_basis)
+
+    # --- integration -------------------------------------------------------------------------
+    def forcing(self, params: np.ndarray) -> np.ndarray:
+        """``f (K,N,D)`` from ``params`` ``(D,B)``, ``(K,D,B)`` or per-step ``(K,N,D,B)``."""
+        p = np.asarray(params, dtype=float)
+        D, B, N = self.n_dof, self.n_basis, self.n_steps
+        if p.shape == (D, B):
+            p = p[None, None]
+        elif p.ndim == 3 and p.shape[1:] == (D, B):
+            p = p[:, None]
+        elif not (p.ndim == 4 and p.shape[1:] == (N, D, B)):
+            raise ValueError(f"params must be (D,B), (K,D,B) or (K,N,D,B) with D={D}, B={B}, N={N}; got {p.shape}")
+        # Row-wise sum over the contiguous kernel axis: the result of one rollout does not depend
+        # on how many others share its batch (bitwise).
+        return np.sum(np.ascontiguousarray(p * self.g[None, :, None, :]), axis=-1)
+
+    def integrate(self, f: np.ndarray, n_steps: int | None = None) -> Trajectory:
+        """Integrate the transformation system driven by forcing ``f (K,N,D)``.
+
+        With ``n_steps > N`` the system runs on with zero forcing (to check convergence).
+        """
+        f = np.asarray(f, dtype=float)
+        K, N, D = f.shape
+        n = N if n_steps is None else int(n_steps)
+        y = np.broadcast_to(self.y0, (K, D)).copy()
+        z = np.zeros((K, D))
+        Y = np.empty((K, n, D))
+        YD = np.empty((K, n, D))
+        YDD = np.empty((K, n, D))
+        az, bz, tau, dt, goal = self.alpha_z, self.beta_z, self.tau, self.dt, self.goal
+        zero = np.zeros((K, D))
+        for t in range(n):
+            ft = f[:, t] if t < N else zero
+            zd = (az * (bz * (goal - y) - z) + ft) / tau
+            z = z + zd * dt
+            yd = z / tau
+            y = y + yd * dt
+            Y[:, t], YD[:, t], YDD[:, t] = y, yd, zd / tau
+        return Trajectory(Y, YD, YDD)
+
+    def run(self, params: np.ndarray) -> Trajectory:
+        """Trajectories ``(K,N,D)`` for parameters ``(D,B)``, ``(K,D,B)`` or ``(K,N,D,B)``."""
+        return self.integrate(self.forcing(params))

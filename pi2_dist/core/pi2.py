@@ -1,0 +1,128 @@
+"""The PI² update of Table I (Theodorou, Buchli, Stulp, Schaal), vectorized.
+
+Shapes: ``D`` degrees of freedom, ``B`` basis functions per DOF, ``K`` rollouts, ``N`` time steps.
+The policy command of DOF ``d`` at step ``t`` is ``g_tᵀ(θ_d + ε_{t,d})``.
+
+A plain loop transcription of the same table lives in :mod:`pi2_dist.core.pi2_loop`; the tests
+demand agreement to ~1e-12 between the two.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+__all__ = ["projections", "project_noise", "control_costs", "cost_to_go", "probabilities", "update"]
+
+
+def _check(theta, eps, q, phi, g, w, R):
+    theta = np.asarray(theta, dtype=float)
+    eps = np.asarray(eps, dtype=float)
+    q = np.asarray(q, dtype=float)
+    phi = np.asarray(phi, dtype=float)
+    g = np.asarray(g, dtype=float)
+    w = np.asarray(w, dtype=float)
+    R = np.asarray(R, dtype=float)
+    if theta.ndim != 2:
+        raise ValueError(f"theta must be (D,B), got shape {theta.shape}")
+    D, B = theta.shape
+    if eps.ndim != 4 or eps.shape[2:] != (D, B):
+        raise ValueError(f"eps must be (K,N,D,B)=(K,N,{D},{B}), got shape {eps.shape}")
+    K, N = eps.shape[:2]
+    if q.shape != (K, N):
+        raise ValueError(f"q must be (K,N)=({K},{N}), got shape {q.shape}")
+    if phi.shape != (K,):
+        raise ValueError(f"phi must be (K,)=({K},), got shape {phi.shape}")
+    if g.shape != (N, B):
+        raise ValueError(f"g must be (N,B)=({N},{B}), got shape {g.shape}")
+    if w.shape != (N, B):
+        raise ValueError(f"w must be (N,B)=({N},{B}), got shape {w.shape}")
+    if R.shape != (B, B):
+        raise ValueError(f"R must be (B,B)=({B},{B}), got shape {R.shape}")
+    for name, a in (("theta", theta), ("eps", eps), ("q", q), ("phi", phi), ("g", g), ("w", w), ("R", R)):
+        if not np.all(np.isfinite(a)):
+            raise ValueError(f"{name} has non-finite entries")
+    if K < 1:
+        raise ValueError("need at least one rollout (K >= 1)")
+    return theta, eps, q, phi, g, w, R
+
+
+def projections(g: np.ndarray, R: np.ndarray) -> np.ndarray:
+    """Step 2.1: ``M_t = R⁻¹ g_t g_tᵀ / (g_tᵀ R⁻¹ g_t)`` for every step; ``g (N,B)`` → ``(N,B,B)``."""
+    Rinv_g = np.linalg.solve(R, g.T).T  # (N,B): R⁻¹ g_t
+    denom = np.sum(g * Rinv_g, axis=1)  # (N,):  g_tᵀ R⁻¹ g_t
+    return Rinv_g[:, :, None] * g[:, None, :] / denom[:, None, None]
+
+
+def project_noise(eps: np.ndarray, g: np.ndarray, R: np.ndarray) -> np.ndarray:
+    """``M_t ε_{t,k,d}`` for all k, t, d without forming M: ``R⁻¹g_t (g_tᵀε)/(g_tᵀR⁻¹g_t)``.
+
+    ``eps (K,N,D,B)``, ``g (N,B)`` → ``(K,N,D,B)``.
+    """
+    Rinv_g = np.linalg.solve(R, g.T).T  # (N,B)
+    denom = np.sum(g * Rinv_g, axis=1)  # (N,)
+    s = np.sum(eps * g[None, :, None, :], axis=-1)  # (K,N,D): g_tᵀ ε
+    return (s / denom[None, :, None])[..., None] * Rinv_g[None, :, None, :]
+
+
+def control_costs(theta: np.ndarray, Meps: np.ndarray, R: np.ndarray) -> np.ndarray:
+    """Per-step control cost ``½ Σ_d (θ_d + M_t ε_{t,k,d})ᵀ R (θ_d + M_t ε_{t,k,d})`` → ``(K,N)``."""
+    u = theta[None, None] + Meps  # (K,N,D,B)
+    return 0.5 * np.sum((u @ R) * u, axis=(-1, -2))
+
+
+def cost_to_go(q: np.ndarray, phi: np.ndarray, c: np.ndarray) -> np.ndarray:
+    """Step 2.2: ``S_{i,k} = φ_k + Σ_{j=i}^{N-1} q_{j,k} + Σ_{j=i+1}^{N-1} c_{j,k}`` → ``(K,N)``.
+
+    ``c`` is the per-step control cost from :func:`control_costs`.
+    """
+    q_tail = np.cumsum(q[:, ::-1], axis=1)[:, ::-1]  # Σ_{j>=i} q_j
+    c_tail = np.cumsum(c[:, ::-1], axis=1)[:, ::-1] - c  # Σ_{j>=i+1} c_j
+    return phi[:, None] + q_tail + c_tail
+
+
+def probabilities(S: np.ndarray, h: float = 10.0) -> np.ndarray:
+    """Step 2.3: ``P_{i,k} ∝ exp(-h (S_{i,k} - min_k S) / (max_k S - min_k S))``, normalized over k.
+
+    ``S (K,N)`` → ``(K,N)``; a step where all K costs are equal gets uniform weights.
+    """
+    smin = S.min(axis=0, keepdims=True)
+    span = S.max(axis=0, keepdims=True) - smin
+    flat = span <= 0.0
+    expo = np.exp(-h * (S - smin) / np.where(flat, 1.0, span))
+    expo = np.where(flat, 1.0, expo)
+    return expo / expo.sum(axis=0, keepdims=True)
+
+
+def update(
+    theta: np.ndarray,
+    eps: np.ndarray,
+    q: np.ndarray,
+    phi: np.ndarray,
+    g: np.ndarray,
+    w: np.ndarray,
+    R: np.ndarray,
+    h: float = 10.0,
+) -> np.ndarray:
+    """One PI² parameter update δθ (Table I, steps 2–4).
+
+    Args:
+        theta: ``(D,B)`` current parameters.
+        eps: ``(K,N,D,B)`` exploration noise of each rollout and time step.
+        q: ``(K,N)`` state cost per rollout and step (as reported by workers).
+        phi: ``(K,)`` terminal cost per rollout.
+        g: ``(N,B)`` basis vectors ``g_t``.
+        w: ``(N,B)`` kernel activations ``w_t^m`` for step 4's time averaging.
+        R: ``(B,B)`` control-cost matrix (positive definite).
+        h: temperature of the softmax (Table I's 1/λ after min–max normalization).
+
+    Returns:
+        ``(D,B)`` the update δθ; apply it as ``θ ← θ + δθ`` (step 5).
+    """
+    theta, eps, q, phi, g, w, R = _check(theta, eps, q, phi, g, w, R)
+    N = eps.shape[1]
+    Meps = project_noise(eps, g, R)  # 2.1: M_t ε, (K,N,D,B)
+    S = cost_to_go(q, phi, control_costs(theta, Meps, R))  # 2.2, (K,N)
+    P = probabilities(S, h)  # 2.3, (K,N)
+    dtheta_t = np.sum(P[:, :, None, None] * Meps, axis=0)  # 3.1, (N,D,B)
+    weights = (N - np.arange(N))[:, None] * w  # 4: (N-i) w_{t_i}^m, (N,B)
+    return np.sum(weights[:, None, :] * dtheta_t, axis=0) / np.sum(weights, axis=0)[None, :]

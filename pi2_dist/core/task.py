@@ -1,0 +1,123 @@
+"""The task interface: what a worker runs and what the learner needs to know about a skill.
+
+A task names its model (an MJCF file under ``tasks/`` or a pure-numpy simulator), its policy layout
+(DOFs, kernels, duration, dt), how the policy output becomes controls (:meth:`Task.execute`), and
+its cost terms (:meth:`Task.cost`, :meth:`Task.control_cost_matrix`). Cost code is kept apart from
+execution (as in dmpbbo), so a robot driver that records the same signals reuses it unchanged.
+
+Rollout statuses: ``ok``; ``diverged`` (NaN/inf state or simulator warnings — the rollout is
+reported, not raised, and the learner leaves it out of the update); ``rejected`` and ``aborted``
+(robot workers).
+"""
+
+from __future__ import annotations
+
+import abc
+from dataclasses import dataclass, field
+from typing import ClassVar
+
+import numpy as np
+
+from .dmp import DMP, Trajectory
+
+STATUSES = ("ok", "diverged", "rejected", "aborted")
+
+Signals = dict[str, np.ndarray]  # name -> (K, N, ...) recorded per rollout and step
+
+
+@dataclass(frozen=True)
+class Layout:
+    """Policy layout: ``n_dof`` DMPs of ``n_basis`` kernels over ``duration`` seconds at ``dt``."""
+
+    n_dof: int
+    n_basis: int
+    duration: float
+    dt: float
+
+    @property
+    def n_steps(self) -> int:
+        return int(round(self.duration / self.dt))
+
+
+@dataclass
+class RolloutBatch:
+    """What a batch of K rollouts produced: the cost terms the learner needs, per rollout."""
+
+    q: np.ndarray  # (K,N) state cost per step
+    phi: np.ndarray  # (K,) terminal cost
+    status: list[str]  # (K,) one of STATUSES
+    metrics: dict[str, np.ndarray] = field(default_factory=dict)  # name -> (K,), e.g. via_error
+    reason: list[str] = field(default_factory=list)  # (K,) empty for ok rollouts
+
+
+class Task(abc.ABC):
+    """Base class of every registered task. Subclasses set ``layout`` and implement the rest."""
+
+    name: ClassVar[str] = ""
+    description: ClassVar[str] = ""
+    tags: ClassVar[tuple[str, ...]] = ()
+    #: True when :meth:`execute` is open loop over the DMP output (batched ``mujoco.rollout`` ok).
+    open_loop: ClassVar[bool] = True
+
+    layout: Layout
+
+    # --- policy -----------------------------------------------------------------------------
+    @abc.abstractmethod
+    def dmp(self) -> DMP:
+        """The DMP whose output drives the task (built once; cache it)."""
+
+    def initial_theta(self) -> np.ndarray:
+        """θ₀ ``(D,B)``; zeros unless the task ships a hand-made start."""
+        return np.zeros((self.layout.n_dof, self.layout.n_basis))
+
+    @abc.abstractmethod
+    def sigma0(self) -> np.ndarray:
+        """Initial exploration standard deviation per DOF, ``(D,)``."""
+
+    @abc.abstractmethod
+    def control_cost_matrix(self) -> np.ndarray:
+        """``R (B,B)`` of the control cost ``½ θᵀ R θ`` the learner adds per step."""
+
+    # --- execution and cost (kept apart) -----------------------------------------------------
+    @abc.abstractmethod
+    def execute(self, traj: Trajectory, *, threads: int = 1) -> tuple[Signals, np.ndarray]:
+        """Run K rollouts following the DMP output; returns the recorded signals and a ``(K,)``
+        bool array that is False where the simulation diverged."""
+
+    @abc.abstractmethod
+    def cost(self, signals: Signals) -> tuple[np.ndarray, np.ndarray]:
+        """State cost ``q (K,N)`` and terminal cost ``φ (K,)`` from recorded signals."""
+
+    def metrics(self, signals: Signals) -> dict[str, np.ndarray]:
+        """Task-specific diagnostics per rollout, name → ``(K,)`` (e.g. via-point error in m)."""
+        return {}
+
+    # --- composition ------------------------------------------------------------------------
+    def rollout(self, params: np.ndarray, *, threads: int = 1) -> RolloutBatch:
+        """Policy → execution → cost for parameters ``(K,N,D,B)`` (θ + ε per rollout and step)."""
+        traj = self.dmp().run(params)
+        return self.evaluate(traj, threads=threads)
+
+    def evaluate(self, traj: Trajectory, *, threads: int = 1) -> RolloutBatch:
+        K, N = traj.y.shape[:2]
+        signals, ok = self.execute(traj, threads=threads)
+        ok = np.asarray(ok, dtype=bool).copy()
+        q, phi = self.cost(signals)
+        q = np.asarray(q, dtype=float)
+        phi = np.asarray(phi, dtype=float)
+        if q.shape != (K, N) or phi.shape != (K,):
+            raise RuntimeError(f"task {self.name}: cost returned q{q.shape}, phi{phi.shape}; expected ({K},{N}), ({K},)")
+        ok &= np.all(np.isfinite(q), axis=1) & np.isfinite(phi)
+        mets = {k: np.asarray(v, dtype=float) for k, v in self.metrics(signals).items()}
+        q = np.where(ok[:, None], q, 0.0)
+        phi = np.where(ok, phi, 0.0)
+        for k in mets:
+            mets[k] = np.where(ok & np.isfinite(mets[k]), mets[k], np.nan)
+        status = ["ok" if o else "diverged" for o in ok]
+        reason = ["" if o else "simulation diverged (non-finite state or cost)" for o in ok]
+        return RolloutBatch(q=q, phi=phi, status=status, metrics=mets, reason=reason)
+
+    def describe(self) -> str:
+        lay = self.layout
+        return (f"{lay.n_dof} DOF x {lay.n_basis} kernels, {lay.duration:g} s at dt={lay.dt:g} "
+                f"(N={lay.n_steps})")

@@ -1,0 +1,1 @@
+"""Learner side: the optimizer loop, in-process or over Zenoh."""

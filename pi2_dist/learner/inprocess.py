@@ -1,0 +1,40 @@
+"""The single-process runner: an optimizer on a task with rollouts executed in this process.
+
+Used by tests, by ``pi2 run`` and as the benchmark's raw baseline (no messaging).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import numpy as np
+
+from pi2_dist.core.optimizer import CurveRow
+from pi2_dist.core.task import Task
+from pi2_dist.worker.execute import run_rollouts
+
+
+def step(task: Task, opt, *, threads: int = 1) -> CurveRow:
+    """One ask → rollouts → tell cycle."""
+    b = opt.ask()
+    res = run_rollouts(task, run_seed=b.run_seed, update=b.update, theta=b.theta, sigma=b.sigma,
+                       noise_mode=b.noise_mode, indices=b.indices, threads=threads)
+    return opt.tell(b.update, res.q, res.phi, res.status, res.metrics)
+
+
+def run_inprocess(task: Task, opt, *, threads: int = 1,
+                  on_row: Callable[[CurveRow], None] | None = None) -> list[CurveRow]:
+    """Run ``opt`` to completion on ``task``; returns the learning curve (θ_0 … θ_U)."""
+    while not opt.done:
+        row = step(task, opt, threads=threads)
+        if on_row is not None:
+            on_row(row)
+    return opt.curve
+
+
+def final_metrics(opt) -> dict[str, float]:
+    return dict(opt.curve[-1].metrics) if opt.curve else {}
+
+
+def curve_costs(curve: list[CurveRow]) -> np.ndarray:
+    return np.array([r.cost for r in curve])

@@ -1,0 +1,1 @@
+"""Worker side: regenerate noise from seeds, run rollouts, report costs."""
