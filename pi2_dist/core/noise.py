@@ -54,10 +54,11 @@ def standard_noise(
 
 def rollout_noise(
     run_seed: int, update: int, index: int, *, sigma: np.ndarray, n_steps: int, n_basis: int, mode: str,
-    active: np.ndarray | None = None,
+    active: np.ndarray | None = None, cov_factor: np.ndarray | None = None,
 ) -> np.ndarray:
     """Noise ``ε (N,D,B)`` of one rollout, scaled per DOF by ``sigma (D,)``.
 
+    ``cov_factor (D,B,B)`` (optional) correlates the kernels of each DOF: ``ε_{t,d} = σ_d L_d z_{t,d}``.
     ``index == EVAL_INDEX`` is the noiseless evaluation rollout and gives zeros.
     """
     sigma = np.asarray(sigma, dtype=float)
@@ -67,15 +68,21 @@ def rollout_noise(
     if index == EVAL_INDEX:
         return np.zeros((n_steps, n_dof, n_basis))
     z = standard_noise(run_seed, update, index, n_steps=n_steps, n_dof=n_dof, n_basis=n_basis, mode=mode, active=active)
+    if cov_factor is not None:
+        L = np.asarray(cov_factor, dtype=float)
+        if L.shape != (n_dof, n_basis, n_basis):
+            raise ValueError(f"cov_factor must be (D,B,B)=({n_dof},{n_basis},{n_basis}), got {L.shape}")
+        z = np.sum(L[None] * z[:, :, None, :], axis=-1)  # (N,D,B): L_d z_{t,d}, row-wise sums
     return z * sigma[None, :, None]
 
 
 def batch_noise(
     run_seed: int, update: int, indices, *, sigma: np.ndarray, n_steps: int, n_basis: int, mode: str,
-    active: np.ndarray | None = None,
+    active: np.ndarray | None = None, cov_factor: np.ndarray | None = None,
 ) -> np.ndarray:
     """Stacked :func:`rollout_noise` for several rollout indices → ``(K,N,D,B)``."""
     return np.stack([
-        rollout_noise(run_seed, update, int(i), sigma=sigma, n_steps=n_steps, n_basis=n_basis, mode=mode, active=active)
+        rollout_noise(run_seed, update, int(i), sigma=sigma, n_steps=n_steps, n_basis=n_basis, mode=mode,
+                      active=active, cov_factor=cov_factor)
         for i in indices
     ]) if len(indices) else np.zeros((0, n_steps, len(sigma), n_basis))

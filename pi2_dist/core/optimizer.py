@@ -45,6 +45,13 @@ class Batch:
     noise_mode: str
     indices: tuple[int, ...]
     final: bool = False  # evaluation only, after the last update
+    #: optional ``(D,B,B)`` lower-triangular factor L_d: correlated noise ε_{t,d} = σ_d L_d z_{t,d}
+    #: (PI²-CMA); None means identity.
+    cov_factor: np.ndarray | None = None
+    #: optional ``(n_new,D,B)`` explicit parameters of the new rollouts, held over each rollout
+    #: (optimizers whose samples do not come from the seeded noise, e.g. CMA-ES). Workers then use
+    #: these instead of θ + ε(seed).
+    explicit: np.ndarray | None = None
 
     @property
     def n_new(self) -> int:
@@ -164,7 +171,8 @@ class PI2:
         """ε ``(K_new,N,D,B)`` of the batch's new rollouts, regenerated from their seeds."""
         new = [i for i in batch.indices if i != EVAL_INDEX]
         return batch_noise(batch.run_seed, batch.update, new, sigma=batch.sigma, n_steps=self.n_steps,
-                           n_basis=self.theta.shape[1], mode=batch.noise_mode, active=self.active)
+                           n_basis=self.theta.shape[1], mode=batch.noise_mode, active=self.active,
+                           cov_factor=batch.cov_factor)
 
     def eval_cost(self, theta: np.ndarray, q: np.ndarray, phi: float) -> float:
         """Noiseless total cost ``φ + Σ_t (q_t + ½ Σ_d θ_dᵀ R θ_d)`` (step 6)."""

@@ -11,14 +11,13 @@ import numpy as np
 
 from pi2_dist.core.optimizer import CurveRow
 from pi2_dist.core.task import Task
-from pi2_dist.worker.execute import run_rollouts
+from pi2_dist.worker.execute import run_batch
 
 
 def step(task: Task, opt, *, threads: int = 1) -> CurveRow:
     """One ask → rollouts → tell cycle."""
     b = opt.ask()
-    res = run_rollouts(task, run_seed=b.run_seed, update=b.update, theta=b.theta, sigma=b.sigma,
-                       noise_mode=b.noise_mode, indices=b.indices, threads=threads)
+    res = run_batch(task, b, threads=threads)
     return opt.tell(b.update, res.q, res.phi, res.status, res.metrics)
 
 
