@@ -19,7 +19,7 @@ def update_loop(theta, eps, q, phi, g, w, R, h: float = 10.0) -> np.ndarray:
     M = []
     for t in range(N):
         gt = g[t].reshape(B, 1)
-        M.append(Rinv @ gt @ gt.T / float(gt.T @ Rinv @ gt))
+        M.append(Rinv @ gt @ gt.T / (gt.T @ Rinv @ gt).item())
     # step 2.2: cost-to-go of every rollout from every step
     S = np.zeros((N, K))
     for k in range(K):

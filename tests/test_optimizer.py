@@ -1,0 +1,138 @@
+"""The ask/tell PI² optimizer: guards, reuse, annealing, checkpoints, learning."""
+
+import numpy as np
+import pytest
+
+from pi2_dist.core import registry
+from pi2_dist.core.noise import EVAL_INDEX
+from pi2_dist.core.optimizer import PI2, TellError
+from pi2_dist.learner.inprocess import run_inprocess, step
+from pi2_dist.worker.execute import run_batch
+
+
+def opt_for(name="viapoint-kin-2", **kw):
+    task = registry.make(name)
+    kw.setdefault("n_updates", 5)
+    return task, PI2.for_task(task, **kw)
+
+
+def test_ask_gives_eval_first_and_reuse_shrinks_new_rollouts():
+    task, opt = opt_for(n_rollouts=10, n_reuse=5)
+    b0 = opt.ask()
+    assert b0.indices == (EVAL_INDEX, *range(10)) and not b0.final
+    assert opt.ask() is b0  # asking twice returns the open batch
+    step(task, opt)
+    b1 = opt.ask()
+    assert b1.update == 1 and b1.indices == (EVAL_INDEX, *range(5))
+
+
+def test_tell_guards():
+    task, opt = opt_for()
+    b = opt.ask()
+    res = run_batch(task, b)
+    with pytest.raises(TellError, match="open batch is update 0"):
+        opt.tell(1, res.q, res.phi)
+    with pytest.raises(TellError, match=r"q must be \(rollouts, N\)"):
+        opt.tell(0, res.q[:, :-1], res.phi)
+    with pytest.raises(TellError, match=r"phi must be"):
+        opt.tell(0, res.q, res.phi[:-1])
+    opt.tell(0, res.q, res.phi, res.status)
+    with pytest.raises(TellError, match="already told"):
+        opt.tell(0, res.q, res.phi, res.status)
+    with pytest.raises(TellError, match="status must be"):
+        opt.ask()
+        opt.tell(1, res.q[:6], res.phi[:6], ["fine"] * 6)
+
+
+def test_construction_errors():
+    task = registry.make("viapoint-kin-2")
+    with pytest.raises(ValueError, match="n_reuse"):
+        PI2.for_task(task, n_updates=3, n_rollouts=5, n_reuse=5)
+    with pytest.raises(ValueError, match="K\\) must be >= 1"):
+        PI2.for_task(task, n_updates=3, n_rollouts=0, n_reuse=0)
+    with pytest.raises(ValueError, match="unknown noise mode"):
+        PI2.for_task(task, n_updates=3, noise_mode="pink")
+
+
+def test_curve_has_u_plus_one_rows_and_counts_rollouts():
+    task, opt = opt_for(n_updates=4, n_rollouts=10, n_reuse=5)
+    curve = run_inprocess(task, opt)
+    assert [r.update for r in curve] == [0, 1, 2, 3, 4]
+    assert [r.rollouts for r in curve] == [0, 10, 15, 20, 25]
+    assert opt.done
+    with pytest.raises(RuntimeError, match="complete"):
+        opt.ask()
+
+
+def test_linear_annealing():
+    _, opt = opt_for(n_updates=10)
+    s0 = opt.sigma0
+    np.testing.assert_allclose(opt.sigma(0), s0)
+    np.testing.assert_allclose(opt.sigma(5), 0.5 * s0)
+    np.testing.assert_allclose(opt.sigma(10), 0.1 * s0)
+
+
+def test_reused_noise_is_re_expressed_against_new_theta():
+    task, opt = opt_for(n_rollouts=6, n_reuse=2)
+    b0 = opt.ask()
+    eps0 = opt.noise(b0)
+    res = run_batch(task, b0)
+    opt.tell(0, res.q, res.phi, res.status)
+    # the reused rollouts' absolute parameters θ_old + ε are preserved
+    absolute = opt.theta[None, None] + opt._reuse_eps
+    old_absolute = b0.theta[None, None] + eps0
+    assert any(np.allclose(absolute[0], old_absolute[k]) for k in range(6))
+    assert len(opt._reuse_q) == 2
+
+
+def test_failed_rollouts_are_left_out():
+    task, opt = opt_for(n_rollouts=4, n_reuse=0)
+    b = opt.ask()
+    res = run_batch(task, b)
+    status = list(res.status)
+    status[2] = "diverged"
+    row = opt.tell(0, res.q, res.phi, status)
+    assert row.n_used == 3
+
+
+def test_noiseless_eval_cost_is_the_curve():
+    task, opt = opt_for(n_updates=1)
+    b = opt.ask()
+    res = run_batch(task, b)
+    row = opt.tell(0, res.q, res.phi, res.status, res.metrics)
+    th = b.theta
+    control = 0.5 * np.sum((th @ opt.R) * th) * opt.n_steps
+    assert row.cost == pytest.approx(res.phi[0] + res.q[0].sum() + control, rel=1e-12)
+    assert "via_error" in row.metrics
+
+
+def test_checkpoint_round_trip_continues_bit_identically(tmp_path):
+    task, a = opt_for(n_updates=6)
+    for _ in range(3):
+        step(task, a)
+    np.savez(tmp_path / "ck.npz", **a.state())
+    _, b = opt_for(n_updates=6)
+    b.load_state(np.load(tmp_path / "ck.npz", allow_pickle=False))
+    run_inprocess(task, a)
+    run_inprocess(task, b)
+    assert [r.cost for r in a.curve] == [r.cost for r in b.curve]
+    np.testing.assert_array_equal(a.theta, b.theta)
+    _, c = opt_for(n_updates=6, seed=99)
+    with pytest.raises(ValueError, match="checkpoint is for"):
+        c.load_state(np.load(tmp_path / "ck.npz", allow_pickle=False))
+
+
+@pytest.mark.parametrize("mode,factor", [("step", 0.9), ("rollout", 0.5), ("basis", 0.5)])
+def test_learning_reduces_cost_in_every_noise_mode(mode, factor):
+    # per-step noise is white in time and the DMP filters most of it: it explores least
+    task, opt = opt_for("viapoint-kin-10", n_updates=20, noise_mode=mode)
+    curve = run_inprocess(task, opt)
+    assert curve[-1].cost < factor * curve[0].cost
+
+
+def test_same_seed_same_curve_different_seed_different_curve():
+    runs = []
+    for seed in (3, 3, 4):
+        task, opt = opt_for(n_updates=5, seed=seed)
+        runs.append([r.cost for r in run_inprocess(task, opt)])
+    assert runs[0] == runs[1] and runs[0] != runs[2]
