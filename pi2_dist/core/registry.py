@@ -6,6 +6,7 @@ The task modules live in the top-level ``tasks`` package and register on import.
 from __future__ import annotations
 
 import importlib
+import re
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -42,9 +43,14 @@ def _load() -> None:
         importlib.import_module("tasks")
 
 
+def _natural(name: str) -> list:
+    return [int(p) if p.isdigit() else p for p in re.split(r"(\d+)", name)]
+
+
 def entries() -> list[Entry]:
+    """Registered tasks in natural order (viapoint-2 before viapoint-10)."""
     _load()
-    return [_REGISTRY[k] for k in sorted(_REGISTRY)]
+    return [_REGISTRY[k] for k in sorted(_REGISTRY, key=_natural)]
 
 
 def names() -> list[str]:
@@ -55,6 +61,6 @@ def make(name: str) -> Task:
     """Build the task registered under ``name``; unknown names fail with the list of known ones."""
     _load()
     if name not in _REGISTRY:
-        raise UnknownTaskError(f"unknown task {name!r}; known tasks: {', '.join(sorted(_REGISTRY))}")
+        raise UnknownTaskError(f"unknown task {name!r}; known tasks: {', '.join(names())}")
     task = _REGISTRY[name].factory()
     return task
