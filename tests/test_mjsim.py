@@ -4,7 +4,7 @@ import mujoco
 import numpy as np
 import pytest
 
-from pi2_dist.worker.mjsim import SimResult, Simulator, initial_state
+from pi2_dist.worker.mjsim import SimResult, Simulator, initial_state, quiet_mujoco_log
 
 XML = """
 <mujoco>
@@ -30,6 +30,12 @@ XML = """
   </sensor>
 </mujoco>
 """
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _no_mujoco_log_file():
+    with quiet_mujoco_log():  # divergence tests would write MUJOCO_LOG.TXT into the working tree
+        yield
 
 
 @pytest.fixture(scope="module")
@@ -146,3 +152,12 @@ def test_warning_in_last_step_is_seen(sim):
     res = sim.run(c)
     assert res.ok.tolist() == [False, True]
     assert_same(res, sim.run_reference(c))
+
+
+def test_quiet_log_restores_the_config():
+    before = mujoco.MjLogConfig.get()
+    with quiet_mujoco_log():
+        inner = mujoco.MjLogConfig.get()
+        assert not inner.logto_file and not inner.logto_console
+    after = mujoco.MjLogConfig.get()
+    assert (after.logto_file, after.logto_console, after.logfile) == (before.logto_file, before.logto_console, before.logfile)

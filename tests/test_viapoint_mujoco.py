@@ -8,9 +8,16 @@ from pi2_dist.core import registry
 from pi2_dist.core.optimizer import PI2
 from pi2_dist.learner.inprocess import curve_costs, run_inprocess
 from pi2_dist.worker.execute import rollout_params
+from pi2_dist.worker.mjsim import quiet_mujoco_log
 from tasks import planar_arm
 from tasks.viapoint import ViaPointArmBase, forward_kinematics
 from tasks.viapoint_mujoco import MuJoCoViaPointArm, make
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _no_mujoco_log_file():
+    with quiet_mujoco_log():  # divergence tests would write MUJOCO_LOG.TXT into the working tree
+        yield
 
 
 @pytest.fixture(scope="module")

@@ -35,13 +35,18 @@ its full physics state, whichever MjData or thread runs it, in a batch of any si
 extra simulation step is taken (control repeated) so that the sensors of the last recorded state
 exist and a warning raised in the last step is seen.
 
+MuJoCo logs every warning to the console and to ``MUJOCO_LOG.TXT`` in the working directory;
+a worker that expects diverging exploration can silence that with :func:`quiet_mujoco_log`.
+
 A :class:`Simulator` is not meant to be shared by threads of the caller (it holds a lock so misuse
 is serialised, not corrupted). Use it as a context manager or call :meth:`Simulator.close`.
 """
 
 from __future__ import annotations
 
+import contextlib
 import threading
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 
 import mujoco
@@ -50,6 +55,22 @@ from mujoco import rollout as mj_rollout
 
 FULLPHYSICS = int(mujoco.mjtState.mjSTATE_FULLPHYSICS)
 CTRL_SPEC = int(mujoco.mjtState.mjSTATE_CTRL)
+
+
+@contextlib.contextmanager
+def quiet_mujoco_log() -> Iterator[None]:
+    """Inside the block MuJoCo writes its warnings neither to the console nor to ``MUJOCO_LOG.TXT``
+    (divergence is reported through :attr:`SimResult.ok`). MuJoCo's log configuration is
+    process-wide; the previous one is restored on exit."""
+    old = mujoco.MjLogConfig.get()
+    cfg = mujoco.MjLogConfig.get()
+    cfg.logto_console = False
+    cfg.logto_file = False
+    cfg.set()
+    try:
+        yield
+    finally:
+        old.set()
 
 
 def state_size(model: mujoco.MjModel) -> int:
