@@ -1,0 +1,360 @@
+"""The learner over Zenoh (``pi2 learner``): an optimizer whose rollouts run on remote workers.
+
+Per update: ``opt.ask()`` → one job broadcast (θ, σ, seeds) → rollout indices assigned to the live
+workers (:mod:`pi2_dist.service.scheduler`) → results gathered, reassigning the share of any worker
+that dies or misses its deadline → ``opt.tell()`` with rows in batch order → curve, rollouts and a
+checkpoint written. Zenoh callbacks only decode, validate and queue events; this thread does the work.
+The learner is generic over any optimizer with ask/tell/done/curve/state/load_state.
+"""
+
+from __future__ import annotations
+
+import csv
+import logging
+import queue
+import secrets
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import zenoh
+
+from pi2_dist.core.noise import EVAL_INDEX
+from pi2_dist.core.task import Task
+from pi2_dist.learner import checkpoint
+from pi2_dist.learner.rundir import write_curve
+from pi2_dist.service import codec, keys
+from pi2_dist.service.scheduler import Scheduler
+from pi2_dist.service.session import guarded, make_config, open_session, put
+from pi2_dist.worker.execute import rollout_params
+
+log = logging.getLogger("pi2.learner")
+
+ROLLOUT_COLUMNS = ["update", "index", "worker", "start", "end", "status"]
+
+
+@dataclass
+class LearnerConfig:
+    """A resolved run (what ``config.toml`` holds)."""
+
+    task: str
+    updates: int
+    rollouts: int
+    seed: int
+    out: Path
+    connect: list[str] = field(default_factory=lambda: ["tcp/127.0.0.1:7447"])
+    algo: str = "pi2"
+    reuse: int = 5
+    noise: str = "rollout"
+    annealing: str = "linear"
+    run_id: str = ""  # empty: generated
+    deadline: float = 5.0  # smallest per-ticket deadline, seconds
+    zenoh_config: Path | None = None
+    progress: bool = True
+
+    def optimizer_kw(self) -> dict:
+        return dict(n_updates=self.updates, n_rollouts=self.rollouts, n_reuse=self.reuse, seed=self.seed,
+                    noise_mode=self.noise, annealing=self.annealing)
+
+    def to_toml(self) -> dict:
+        d = {k: v for k, v in asdict(self).items() if v is not None}
+        d["out"] = str(self.out)
+        if self.zenoh_config is not None:
+            d["zenoh_config"] = str(self.zenoh_config)
+        d.pop("progress", None)
+        return {"run": d}
+
+    @classmethod
+    def from_toml(cls, data: dict) -> "LearnerConfig":
+        d = dict(data.get("run", data))
+        unknown = set(d) - set(cls.__dataclass_fields__)
+        if unknown:
+            raise ValueError(f"unknown run settings: {', '.join(sorted(unknown))}")
+        if "out" in d:
+            d["out"] = Path(d["out"])
+        if d.get("zenoh_config"):
+            d["zenoh_config"] = Path(d["zenoh_config"])
+        if isinstance(d.get("connect"), str):
+            d["connect"] = [d["connect"]]
+        return cls(**d)
+
+
+class Interrupted(Exception):
+    """The run was stopped (Ctrl-C or :meth:`DistributedLearner.stop`); the checkpoint is kept."""
+
+
+class DistributedLearner:
+    """Runs ``opt`` on ``task`` with the rollouts executed by Zenoh workers; writes ``cfg.out``."""
+
+    def __init__(self, cfg: LearnerConfig, task: Task, opt, *, resume_meta: dict | None = None) -> None:
+        self.cfg = cfg
+        self.task = task
+        self.opt = opt
+        self.run_id = keys.check_name("run id", cfg.run_id)
+        self.epoch = secrets.token_hex(8)  # this learner incarnation; results of an older one are foreign
+        self.sched = Scheduler(task.name, task.layout.n_steps, deadline_min=cfg.deadline,
+                               robot_time=2.0 * task.layout.duration + 1.0)
+        self.rejects = codec.Rejects(log)
+        self.events: queue.Queue = queue.Queue()
+        self.session: zenoh.Session | None = None
+        self._job_bytes: bytes | None = None
+        self._batch = None
+        self._stop = False
+        meta = resume_meta or {}
+        self.extra: dict[int, dict] = {int(k): v for k, v in meta.get("extra", {}).items()}
+        self.rollout_rows = int(meta.get("rollout_rows", 0))
+        self.elapsed0 = float(meta.get("elapsed", 0.0))
+        self.rollouts_run = int(meta.get("rollouts_run", 0))
+        self.t_start = time.monotonic()
+        self.last_warn = 0.0
+
+    # --- callbacks (Zenoh threads) -------------------------------------------------------------
+    def _on_result(self, sample: zenoh.Sample) -> None:
+        key = str(sample.key_expr)
+        try:
+            msg = codec.decode(sample.payload.to_bytes(), (codec.Result, codec.Decline))
+        except codec.CodecError as e:
+            self.rejects.add(e.reason, e.detail, f"result on {key}")
+            return
+        if msg.run != self.run_id or key != keys.result(self.run_id, msg.worker):
+            self.rejects.add("foreign", f"{msg.TYPE} of run {msg.run} from {msg.worker} on {key}", "result")
+        elif msg.epoch != self.epoch:
+            self.rejects.add("foreign", f"{msg.TYPE} for another learner incarnation ({msg.epoch})", "result")
+        else:
+            self.events.put((msg.TYPE, msg))
+
+    def _on_liveliness(self, sample: zenoh.Sample) -> None:
+        key = str(sample.key_expr)
+        try:
+            caps = keys.parse_worker_token(key)
+        except keys.KeyError_ as e:
+            self.rejects.add("token", str(e), "liveliness")
+            return
+        self.events.put(("up" if sample.kind == zenoh.SampleKind.PUT else "down", caps))
+
+    def _on_job_query(self, query: zenoh.Query) -> None:
+        data = self._job_bytes
+        if data is not None:
+            query.reply(keys.job(self.run_id), data)
+
+    def _on_params_query(self, query: zenoh.Query) -> None:
+        self.events.put(("params", query))
+
+    # --- helpers ----------------------------------------------------------------------------
+    def _answer_params(self, query: zenoh.Query) -> None:
+        b = self._batch
+        try:
+            payload = query.payload
+            req = codec.decode(payload.to_bytes() if payload is not None else b"", codec.ParamsRequest)
+        except codec.CodecError as e:
+            self.rejects.add(e.reason, e.detail, "params query")
+            query.reply_err(f"{e.reason}: {e.detail}".encode())
+            return
+        if b is None or req.run != self.run_id or req.epoch != self.epoch or req.update != b.update \
+                or not set(req.indices) <= set(b.indices):
+            self.rejects.add("stale", f"params request for update {req.update} of {req.run}", "params query")
+            query.reply_err(b"stale or foreign params request")
+            return
+        lay = self.task.layout
+        if len(req.indices) * lay.n_steps * lay.n_dof * lay.n_basis > codec.MAX_ELEMENTS:
+            query.reply_err(b"too many rollouts in one params request")
+            return
+        p = rollout_params(self.task, run_seed=b.run_seed, update=b.update, theta=b.theta, sigma=b.sigma,
+                           noise_mode=b.noise_mode, indices=list(req.indices), cov_factor=b.cov_factor,
+                           explicit=b.explicit)
+        msg = codec.Params(self.run_id, self.epoch, b.update, req.indices, p)
+        query.reply(keys.params(self.run_id), codec.encode(msg))
+
+    def _job(self, b) -> codec.Job:
+        return codec.Job(self.run_id, self.epoch, b.update, self.task.name, self.cfg.algo, b.run_seed,
+                         np.asarray(b.theta, float), np.asarray(b.sigma, float), b.noise_mode, tuple(b.indices),
+                         bool(b.final), b.cov_factor, b.explicit)
+
+    def _handle(self, kind: str, obj, now: float) -> None:
+        if kind == "result":
+            why = self.sched.accept(obj, now)
+            if why is not None:
+                self.rejects.add(why, f"result of {obj.worker} for update {obj.update} ticket {obj.ticket}", "result")
+        elif kind == "decline":
+            if self.sched.decline(obj.worker, obj.ticket):
+                log.warning("worker %s declined: %s", obj.worker, obj.reason)
+        elif kind == "up":
+            new = obj.worker not in self.sched.workers
+            self.sched.worker_up(obj)
+            if new:
+                log.info("worker %s joined (%s, concurrency %d)%s", obj.worker, obj.kind, obj.concurrency,
+                         "" if obj.supports(self.task.name) else f" but does not serve {self.task.name}")
+        elif kind == "down":
+            n = self.sched.worker_down(obj.worker)
+            log.info("worker %s left%s", obj.worker, f"; {n} rollouts reassigned" if n else "")
+        elif kind == "params":
+            self._answer_params(obj)
+
+    def _warn_idle(self, now: float) -> None:
+        if self.sched.pending and self.sched.eligible_count() == 0 and now - self.last_warn > 15.0:
+            if self.last_warn == 0.0 and now - self.t_start < 1.0:
+                return
+            self.last_warn = now
+            log.warning("no workers serving %s on %s; waiting (start one: pi2 worker --connect %s)",
+                        self.task.name, ", ".join(self.cfg.connect), self.cfg.connect[0] if self.cfg.connect else "...")
+
+    def _gather(self, on_tick) -> None:
+        """Run the open update until every rollout has a result."""
+        while True:
+            now = time.monotonic()
+            for t in self.sched.expire(now):
+                log.warning("worker %s missed its deadline for %d rollouts of update %d; reassigning",
+                            t.worker, len(t.indices), self.sched.update)
+            for t in self.sched.assign(now):
+                a = codec.Assign(self.run_id, self.epoch, self.sched.update, t.worker, t.ticket, t.indices,
+                                 t.deadline - now)
+                put(self.session, keys.assign(self.run_id, t.worker), codec.encode(a))
+            self._warn_idle(now)
+            if on_tick is not None:
+                on_tick()
+            if self.sched.complete:
+                return
+            if self._stop:
+                raise Interrupted()
+            try:
+                kind, obj = self.events.get(timeout=0.05)
+                self._handle(kind, obj, time.monotonic())
+                while True:  # drain what else arrived
+                    kind, obj = self.events.get_nowait()
+                    self._handle(kind, obj, time.monotonic())
+            except queue.Empty:
+                pass
+
+    def _tell(self, b):
+        rows = self.sched.rows()
+        q = np.stack([r.q for _, r in rows])
+        phi = np.array([r.phi for _, r in rows])
+        status = [r.status for _, r in rows]
+        names = sorted({m for _, r in rows for m in r.metrics})
+        metrics = {m: np.array([r.metrics.get(m, np.nan) for _, r in rows]) for m in names}
+        row = self.opt.tell(b.update, q, phi, status, metrics)
+        self.rollouts_run += sum(1 for i, _ in rows if i != EVAL_INDEX)
+        return row, rows
+
+    def _write_rollouts(self, update: int, rows) -> None:
+        path = self.cfg.out / "rollouts.csv"
+        new = not path.exists()
+        with open(path, "a", newline="") as f:
+            w = csv.writer(f)
+            if new:
+                w.writerow(ROLLOUT_COLUMNS)
+            for i, r in rows:
+                w.writerow([update, i, r.worker, repr(r.start), repr(r.end), r.status])
+        self.rollout_rows += len(rows)
+
+    def _truncate_rollouts(self) -> None:
+        """Keep the rows the checkpoint knows of (a crash may have appended more)."""
+        path = self.cfg.out / "rollouts.csv"
+        if not path.exists():
+            return
+        lines = path.read_text().splitlines(keepends=True)
+        path.write_text("".join(lines[: 1 + self.rollout_rows]) if self.rollout_rows else "")
+
+    def elapsed(self) -> float:
+        return self.elapsed0 + time.monotonic() - self.t_start
+
+    def _save(self) -> None:
+        meta = {"run_id": self.run_id, "extra": {str(k): v for k, v in self.extra.items()},
+                "rollout_rows": self.rollout_rows, "elapsed": self.elapsed(), "rollouts_run": self.rollouts_run,
+                "dropped": self.rejects.snapshot(), "reassigned": self.sched.stats.reassigned}
+        checkpoint.save(self.cfg.out, self.opt.state(), meta)
+
+    # --- the run ---------------------------------------------------------------------------------
+    def stop(self) -> None:
+        self._stop = True
+
+    def run(self, *, on_update=None, on_tick=None) -> list:
+        """Learn to completion; returns the curve. ``on_update(row, learner)`` after each update."""
+        cfg = self.cfg
+        cfg.out.mkdir(parents=True, exist_ok=True)
+        self._truncate_rollouts()
+        conf = make_config("client", connect=cfg.connect, config_file=cfg.zenoh_config)
+        self.session = open_session(conf, what=f"learner {self.run_id}", endpoints=cfg.connect,
+                                    should_stop=lambda: self._stop)
+        if self.session is None:
+            raise Interrupted()
+        s = self.session
+        decl = []
+        try:
+            if any(r.ok is not None for r in s.liveliness().get(keys.learner_token(self.run_id), timeout=2.0)):
+                raise RuntimeError(f"run id {self.run_id!r} already has a live learner on this network")
+            decl.append(s.declare_subscriber(keys.all_results(self.run_id), guarded("result", log)(self._on_result)))
+            decl.append(s.declare_queryable(keys.job(self.run_id), guarded("job query", log)(self._on_job_query)))
+            decl.append(s.declare_queryable(keys.params(self.run_id), guarded("params query", log)(self._on_params_query)))
+            decl.append(s.liveliness().declare_subscriber(keys.WORKERS, guarded("liveliness", log)(self._on_liveliness),
+                                                          history=True))
+            decl.append(s.liveliness().declare_token(keys.learner_token(self.run_id)))
+            log.info("learner %s: %s, %s, U=%d K=%d seed=%d on %s", self.run_id, self.task.name, cfg.algo, cfg.updates,
+                     cfg.rollouts, cfg.seed, ", ".join(cfg.connect))
+            while not self.opt.done:
+                t0 = time.monotonic()
+                b = self.opt.ask()
+                self._batch = b
+                self._job_bytes = codec.encode(self._job(b))
+                put(s, keys.job(self.run_id), self._job_bytes)
+                self.sched.begin(b.update, b.indices)
+                self._gather(on_tick)
+                row, rows = self._tell(b)
+                dt = time.monotonic() - t0
+                self.extra[row.update] = {"wall": round(self.elapsed(), 6), "update_s": round(dt, 6),
+                                          "workers": len(self.sched.workers)}
+                self._write_rollouts(b.update, rows)
+                write_curve(cfg.out / "curve.csv", self.opt.curve, self.extra)
+                self._save()
+                if on_update is not None:
+                    on_update(row, self)
+            final = self._batch.theta if self._batch is not None else getattr(self.opt, "theta", None)
+            if final is not None:
+                np.save(cfg.out / "theta.npy", np.asarray(final, float))
+            log.info("learner %s done: %d updates in %.2f s; %d rollouts reassigned, dropped %s", self.run_id,
+                     cfg.updates, self.elapsed(), self.sched.stats.reassigned, self.rejects.snapshot() or "none")
+            return self.opt.curve
+        finally:
+            self._job_bytes = None
+            for d in reversed(decl):
+                try:
+                    d.undeclare()
+                except Exception:
+                    log.exception("undeclare failed")
+            s.close()
+
+
+# --- the whole run: config, resume, files ---------------------------------------------------------
+def write_config(cfg: LearnerConfig) -> None:
+    import tomli_w
+
+    cfg.out.mkdir(parents=True, exist_ok=True)
+    tmp = cfg.out / "config.toml.tmp"
+    tmp.write_bytes(tomli_w.dumps(cfg.to_toml()).encode())
+    tmp.replace(cfg.out / "config.toml")
+
+
+def read_config(run_dir: Path) -> LearnerConfig:
+    import tomllib
+
+    with open(Path(run_dir) / "config.toml", "rb") as f:
+        return LearnerConfig.from_toml(tomllib.load(f))
+
+
+def prepare(cfg: LearnerConfig, *, resume: bool = False) -> DistributedLearner:
+    """Task, optimizer (restored from ``cfg.out``'s checkpoint when resuming) and learner."""
+    from pi2_dist.core import registry
+    from pi2_dist.learner.algos import make_optimizer
+
+    task = registry.make(cfg.task)
+    opt = make_optimizer(cfg.algo, task, **cfg.optimizer_kw())
+    meta = None
+    if resume:
+        state, meta = checkpoint.load(cfg.out)
+        opt.load_state(state)
+        cfg.run_id = meta.get("run_id", cfg.run_id)
+    if not cfg.run_id:
+        cfg.run_id = f"{cfg.task}-s{cfg.seed}-{secrets.token_hex(3)}"
+    write_config(cfg)
+    return DistributedLearner(cfg, task, opt, resume_meta=meta)

@@ -1,0 +1,414 @@
+"""The one wire codec of the protocol: msgpack maps with a version and a type, validated on receipt.
+
+Every message is a msgpack map ``{"v": 1, "type": <str>, ...fields}``. numpy arrays travel as the
+map ``{"dtype": "<f8", "shape": [...], "bytes": <bin>}`` (little-endian float64, C order). No pickle,
+no msgpack extension types. :func:`decode` checks the size cap, the version, the type and every
+field (types, ranges, shapes, consistency between fields, finiteness) and raises
+:class:`CodecError` with a short ``reason`` code (for counting) and a readable detail; :class:`Rejects`
+counts and logs those reasons. Schemas are written up in ``docs/protocol.md``.
+
+Shapes: ``D`` DOFs, ``B`` kernels, ``N`` time steps, ``n`` rollouts of the message.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import threading
+from collections import Counter
+from dataclasses import dataclass, fields
+from typing import Any, ClassVar
+
+import msgpack
+import numpy as np
+
+from pi2_dist.core.noise import EVAL_INDEX, NOISE_MODES
+from pi2_dist.core.task import STATUSES
+
+from .keys import NAME_RE
+
+PROTOCOL_VERSION = 1
+MAX_MESSAGE_BYTES = 64 << 20  # 64 MiB
+MAX_ELEMENTS = 8 << 20  # elements of one array (64 MiB of float64)
+MAX_ROLLOUTS = 100_000  # indices in one message
+MAX_INDEX = (1 << 31) - 1
+MAX_UPDATE = (1 << 31) - 1
+MAX_SEED = (1 << 63) - 1
+MAX_TICKET = (1 << 63) - 1
+MAX_DIM = 4096  # D, B
+MAX_STEPS = 1_000_000  # N
+MAX_METRICS = 64
+MAX_TEXT = 1000  # characters of a reason
+FLOAT = "<f8"
+
+log = logging.getLogger("pi2.codec")
+
+
+class CodecError(ValueError):
+    """A message refused at the boundary; ``reason`` is a short code, ``detail`` says what was wrong."""
+
+    def __init__(self, reason: str, detail: str) -> None:
+        super().__init__(f"{reason}: {detail}")
+        self.reason = reason
+        self.detail = detail
+
+
+# --- messages -------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class Job:
+    """One update's work, broadcast once per update (and served by the learner's job queryable).
+
+    theta ``(D,B)``, sigma ``(D,)``, cov_factor ``(D,B,B)`` or None, explicit ``(m,D,B)`` or None
+    (parameters of rollout index ``i`` are ``explicit[i]``; ``m > max(indices)``).
+    """
+
+    TYPE: ClassVar[str] = "job"
+    run: str
+    epoch: str
+    update: int
+    task: str
+    algo: str
+    seed: int
+    theta: np.ndarray
+    sigma: np.ndarray
+    noise_mode: str
+    indices: tuple[int, ...]
+    final: bool = False
+    cov_factor: np.ndarray | None = None
+    explicit: np.ndarray | None = None
+
+
+@dataclass(frozen=True)
+class Assign:
+    """Rollout indices of an update given to one worker under a ticket; ``deadline`` in seconds."""
+
+    TYPE: ClassVar[str] = "assign"
+    run: str
+    epoch: str
+    update: int
+    worker: str
+    ticket: int
+    indices: tuple[int, ...]
+    deadline: float
+
+
+@dataclass(frozen=True)
+class Result:
+    """What a worker observed for the rollouts of one ticket, rows in ``indices`` order.
+
+    q ``(n,N)`` and phi ``(n,)`` finite (rows of failed rollouts are zeros), metrics name → ``(n,)``
+    (finite or NaN), start/end ``(n,)`` wall-clock Unix seconds of each rollout's execution.
+    """
+
+    TYPE: ClassVar[str] = "result"
+    run: str
+    epoch: str
+    update: int
+    worker: str
+    ticket: int
+    indices: tuple[int, ...]
+    q: np.ndarray
+    phi: np.ndarray
+    status: tuple[str, ...]
+    reason: tuple[str, ...]
+    metrics: dict[str, np.ndarray]
+    start: np.ndarray
+    end: np.ndarray
+
+
+@dataclass(frozen=True)
+class Decline:
+    """A worker refusing a ticket (task not supported, job unavailable, ...)."""
+
+    TYPE: ClassVar[str] = "decline"
+    run: str
+    epoch: str
+    update: int
+    worker: str
+    ticket: int
+    reason: str
+
+
+@dataclass(frozen=True)
+class ParamsRequest:
+    """Query payload on the ``params`` key: the explicit θ+ε of some rollouts (foreign workers)."""
+
+    TYPE: ClassVar[str] = "params_request"
+    run: str
+    epoch: str
+    update: int
+    worker: str
+    indices: tuple[int, ...]
+
+
+@dataclass(frozen=True)
+class Params:
+    """Reply to :class:`ParamsRequest`: params ``(n,N,D,B)``, θ + ε per rollout and step."""
+
+    TYPE: ClassVar[str] = "params"
+    run: str
+    epoch: str
+    update: int
+    indices: tuple[int, ...]
+    params: np.ndarray
+
+
+MESSAGES = {m.TYPE: m for m in (Job, Assign, Result, Decline, ParamsRequest, Params)}
+Message = Job | Assign | Result | Decline | ParamsRequest | Params
+
+
+# --- encoding -------------------------------------------------------------------------------------
+def _wire(v: Any) -> Any:
+    if isinstance(v, np.ndarray):
+        a = np.ascontiguousarray(v, dtype=FLOAT)
+        return {"dtype": FLOAT, "shape": list(a.shape), "bytes": a.tobytes()}
+    if isinstance(v, tuple):
+        return [_wire(x) for x in v]
+    if isinstance(v, dict):
+        return {k: _wire(x) for k, x in v.items()}
+    if isinstance(v, (np.integer,)):
+        return int(v)
+    if isinstance(v, (np.floating,)):
+        return float(v)
+    return v
+
+
+def encode(msg: Message) -> bytes:
+    """msgpack bytes of a message (version and type first)."""
+    body: dict[str, Any] = {"v": PROTOCOL_VERSION, "type": msg.TYPE}
+    for f in fields(msg):
+        body[f.name] = _wire(getattr(msg, f.name))
+    return msgpack.packb(body, use_bin_type=True)
+
+
+# --- decoding -------------------------------------------------------------------------------------
+def decode(data: bytes, expect: tuple[type, ...] | type | None = None) -> Message:
+    """Parse and validate one message; raises :class:`CodecError` (never anything else)."""
+    try:
+        return _decode(data, expect)
+    except CodecError:
+        raise
+    except Exception as e:  # a validator bug must not escape as a crash of a callback
+        raise CodecError("invalid", f"{type(e).__name__}: {e}") from None
+
+
+def _decode(data: bytes, expect) -> Message:
+    if not isinstance(data, (bytes, bytearray, memoryview)):
+        raise CodecError("invalid", f"payload is {type(data).__name__}, not bytes")
+    if len(data) > MAX_MESSAGE_BYTES:
+        raise CodecError("size", f"message of {len(data)} bytes exceeds {MAX_MESSAGE_BYTES}")
+    try:
+        d = msgpack.unpackb(bytes(data), raw=False, strict_map_key=True, use_list=True,
+                            max_bin_len=MAX_MESSAGE_BYTES, max_str_len=1 << 20, max_array_len=MAX_ROLLOUTS,
+                            max_map_len=1024, max_ext_len=0)
+    except Exception as e:
+        raise CodecError("msgpack", f"not a msgpack message ({type(e).__name__}: {str(e)[:80]})") from None
+    if not isinstance(d, dict):
+        raise CodecError("invalid", f"message is a msgpack {type(d).__name__}, not a map")
+    v = d.get("v")
+    if type(v) is not int or v != PROTOCOL_VERSION:
+        raise CodecError("version", f"protocol version {v!r:.20}, expected {PROTOCOL_VERSION}")
+    t = d.get("type")
+    cls = MESSAGES.get(t) if isinstance(t, str) else None
+    if cls is None:
+        raise CodecError("type", f"unknown message type {t!r:.40}")
+    if expect is not None:
+        exp = expect if isinstance(expect, tuple) else (expect,)
+        if cls not in exp:
+            raise CodecError("type", f"{t} message where {'/'.join(c.TYPE for c in exp)} was expected")
+    return _PARSERS[cls](_Fields(d, t))
+
+
+class _Fields:
+    """Typed accessors that raise CodecError naming the field."""
+
+    def __init__(self, d: dict, t: str) -> None:
+        self.d, self.t = d, t
+
+    def _get(self, name: str):
+        if name not in self.d:
+            raise CodecError("field", f"{self.t}.{name} is missing")
+        return self.d[name]
+
+    def fail(self, reason: str, name: str, what: str):
+        raise CodecError(reason, f"{self.t}.{name} {what}")
+
+    def name(self, key: str) -> str:
+        v = self._get(key)
+        if not isinstance(v, str) or not NAME_RE.match(v):
+            self.fail("field", key, f"must be 1-64 chars of [A-Za-z0-9_.-], got {v!r:.70}")
+        return v
+
+    def text(self, key: str, v=None) -> str:
+        v = self._get(key) if v is None else v
+        if not isinstance(v, str) or len(v) > MAX_TEXT:
+            self.fail("field", key, f"must be a string of at most {MAX_TEXT} characters")
+        return v
+
+    def int(self, key: str, lo: int, hi: int) -> int:
+        v = self._get(key)
+        if type(v) is not int or not lo <= v <= hi:
+            self.fail("field", key, f"must be an integer in [{lo}, {hi}], got {v!r:.40}")
+        return v
+
+    def bool(self, key: str) -> bool:
+        v = self._get(key)
+        if type(v) is not bool:
+            self.fail("field", key, f"must be a boolean, got {v!r:.40}")
+        return v
+
+    def float(self, key: str, lo: float, hi: float) -> float:
+        v = self._get(key)
+        if type(v) not in (int, float) or not math.isfinite(v) or not lo <= v <= hi:
+            self.fail("field", key, f"must be a finite number in [{lo}, {hi}], got {v!r:.40}")
+        return float(v)
+
+    def choice(self, key: str, options) -> str:
+        v = self._get(key)
+        if not isinstance(v, str) or v not in options:
+            self.fail("field", key, f"must be one of {', '.join(options)}, got {v!r:.40}")
+        return v
+
+    def indices(self, key: str, *, allow_empty: bool = False) -> tuple[int, ...]:
+        v = self._get(key)
+        if not isinstance(v, list) or (not v and not allow_empty) or len(v) > MAX_ROLLOUTS:
+            self.fail("field", key, f"must be a list of 1..{MAX_ROLLOUTS} rollout indices")
+        for i in v:
+            if type(i) is not int or not EVAL_INDEX <= i <= MAX_INDEX:
+                self.fail("field", key, f"entries must be integers in [{EVAL_INDEX}, {MAX_INDEX}], got {i!r:.40}")
+        if len(set(v)) != len(v):
+            self.fail("field", key, "has repeated indices")
+        return tuple(v)
+
+    def strings(self, key: str, n: int, options=None) -> tuple[str, ...]:
+        v = self._get(key)
+        if not isinstance(v, list) or len(v) != n:
+            self.fail("shape", key, f"must be a list of {n} strings")
+        for s in v:
+            if options is not None:
+                if not isinstance(s, str) or s not in options:
+                    self.fail("field", key, f"entries must be one of {', '.join(options)}, got {s!r:.40}")
+            else:
+                self.text(key, s)
+        return tuple(v)
+
+    def array(self, key: str, shape: tuple, *, nan_ok: bool = False, v=None, optional: bool = False):
+        """A float64 array; ``shape`` entries are ints (must match) or (lo, hi) ranges."""
+        if v is None:
+            if optional and self.d.get(key) is None:
+                return None
+            v = self._get(key)
+        if not isinstance(v, dict) or set(v) != {"dtype", "shape", "bytes"}:
+            self.fail("field", key, "must be an array map {dtype, shape, bytes}")
+        if v["dtype"] != FLOAT:
+            self.fail("dtype", key, f"dtype must be {FLOAT!r}, got {v['dtype']!r:.20}")
+        shp = v["shape"]
+        if not isinstance(shp, list) or len(shp) != len(shape) or any(type(s) is not int or s < 0 for s in shp):
+            self.fail("shape", key, f"must have {len(shape)} non-negative integer dimensions, got {shp!r:.60}")
+        for s, want in zip(shp, shape):
+            if isinstance(want, tuple):
+                if not want[0] <= s <= want[1]:
+                    self.fail("shape", key, f"dimension {s} outside [{want[0]}, {want[1]}] (shape {shp})")
+            elif s != want:
+                self.fail("shape", key, f"has shape {tuple(shp)}, expected {tuple(w if isinstance(w, int) else '?' for w in shape)}")
+        n = math.prod(shp)
+        if n > MAX_ELEMENTS:
+            self.fail("size", key, f"has {n} elements, more than {MAX_ELEMENTS}")
+        b = v["bytes"]
+        if not isinstance(b, bytes) or len(b) != 8 * n:
+            self.fail("shape", key, f"carries {len(b) if isinstance(b, bytes) else '?'} bytes for shape {tuple(shp)} (need {8 * n})")
+        a = np.frombuffer(b, dtype=FLOAT).reshape(shp).astype(float)
+        bad = np.isinf(a) if nan_ok else ~np.isfinite(a)
+        if bad.any():
+            self.fail("finite", key, "has non-finite values" if not nan_ok else "has infinite values")
+        return a
+
+
+def _job(f: _Fields) -> Job:
+    theta = f.array("theta", ((1, MAX_DIM), (1, MAX_DIM)))
+    D, B = theta.shape
+    sigma = f.array("sigma", (D,))
+    if np.any(sigma < 0):
+        f.fail("field", "sigma", "must be non-negative")
+    indices = f.indices("indices")
+    cov = f.array("cov_factor", (D, B, B), optional=True)
+    m = max(indices) + 1
+    explicit = f.array("explicit", ((max(m, 0), MAX_ROLLOUTS), D, B), optional=True)
+    return Job(run=f.name("run"), epoch=f.name("epoch"), update=f.int("update", 0, MAX_UPDATE), task=f.name("task"),
+               algo=f.name("algo"), seed=f.int("seed", 0, MAX_SEED), theta=theta, sigma=sigma,
+               noise_mode=f.choice("noise_mode", NOISE_MODES), indices=indices, final=f.bool("final"),
+               cov_factor=cov, explicit=explicit)
+
+
+def _assign(f: _Fields) -> Assign:
+    return Assign(run=f.name("run"), epoch=f.name("epoch"), update=f.int("update", 0, MAX_UPDATE),
+                  worker=f.name("worker"), ticket=f.int("ticket", 0, MAX_TICKET), indices=f.indices("indices"),
+                  deadline=f.float("deadline", 0.0, 1e7))
+
+
+def _result(f: _Fields) -> Result:
+    indices = f.indices("indices")
+    n = len(indices)
+    q = f.array("q", (n, (1, MAX_STEPS)))
+    mets = f._get("metrics")
+    if not isinstance(mets, dict) or len(mets) > MAX_METRICS:
+        f.fail("field", "metrics", f"must be a map of at most {MAX_METRICS} arrays")
+    metrics = {}
+    for k, v in mets.items():
+        if not isinstance(k, str) or not NAME_RE.match(k):
+            f.fail("field", "metrics", f"name {k!r:.40} must be 1-64 chars of [A-Za-z0-9_.-]")
+        metrics[k] = f.array(f"metrics.{k}", (n,), nan_ok=True, v=v)
+    start, end = f.array("start", (n,)), f.array("end", (n,))
+    if np.any(end < start):
+        f.fail("field", "end", "is before start")
+    return Result(run=f.name("run"), epoch=f.name("epoch"), update=f.int("update", 0, MAX_UPDATE),
+                  worker=f.name("worker"), ticket=f.int("ticket", 0, MAX_TICKET), indices=indices, q=q,
+                  phi=f.array("phi", (n,)), status=f.strings("status", n, STATUSES), reason=f.strings("reason", n),
+                  metrics=metrics, start=start, end=end)
+
+
+def _decline(f: _Fields) -> Decline:
+    return Decline(run=f.name("run"), epoch=f.name("epoch"), update=f.int("update", 0, MAX_UPDATE),
+                   worker=f.name("worker"), ticket=f.int("ticket", 0, MAX_TICKET), reason=f.text("reason"))
+
+
+def _params_request(f: _Fields) -> ParamsRequest:
+    return ParamsRequest(run=f.name("run"), epoch=f.name("epoch"), update=f.int("update", 0, MAX_UPDATE),
+                         worker=f.name("worker"), indices=f.indices("indices"))
+
+
+def _params(f: _Fields) -> Params:
+    indices = f.indices("indices")
+    p = f.array("params", (len(indices), (1, MAX_STEPS), (1, MAX_DIM), (1, MAX_DIM)))
+    return Params(run=f.name("run"), epoch=f.name("epoch"), update=f.int("update", 0, MAX_UPDATE),
+                  indices=indices, params=p)
+
+
+_PARSERS = {Job: _job, Assign: _assign, Result: _result, Decline: _decline, ParamsRequest: _params_request,
+            Params: _params}
+
+
+# --- counting refusals ----------------------------------------------------------------------------
+class Rejects:
+    """Thread-safe counts of refused messages by reason; logs the first few of each reason, then every
+    100th (a hostile peer must not flood the log)."""
+
+    def __init__(self, logger: logging.Logger | None = None) -> None:
+        self.counts: Counter[str] = Counter()
+        self._lock = threading.Lock()
+        self._log = logger or log
+
+    def add(self, reason: str, detail: str, source: str = "") -> None:
+        with self._lock:
+            self.counts[reason] += 1
+            n = self.counts[reason]
+        if n <= 5 or n % 100 == 0:
+            self._log.warning("dropped %s message (%s #%d): %s", source or "a", reason, n, detail)
+
+    def total(self) -> int:
+        with self._lock:
+            return sum(self.counts.values())
+
+    def snapshot(self) -> dict[str, int]:
+        with self._lock:
+            return dict(self.counts)

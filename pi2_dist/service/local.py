@@ -1,0 +1,101 @@
+"""``pi2 local``: a router, W worker processes and the learner on this machine (loopback).
+
+Children are started with the ``spawn`` context (never fork after a Zenoh session exists), stopped
+with SIGTERM at the end (or on Ctrl-C) and killed if they do not exit in time.
+"""
+
+from __future__ import annotations
+
+import logging
+import multiprocessing as mp
+import signal
+import socket
+import threading
+import time
+from pathlib import Path
+
+from pi2_dist.learner.distributed import LearnerConfig, prepare
+from pi2_dist.worker.service import WorkerConfig
+
+from pi2_dist.worker import service as worker_service
+
+from . import progress, router
+from .session import free_port
+
+log = logging.getLogger("pi2.local")
+
+
+def _wait_listening(port: int, proc, timeout: float = 10.0) -> bool:
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < timeout:
+        if not proc.is_alive():
+            return False
+        try:
+            with socket.create_connection(("127.0.0.1", port), timeout=0.2):
+                return True
+        except OSError:
+            time.sleep(0.05)
+    return False
+
+
+def start_router(ctx, log_dir: Path, *, attempts: int = 5):
+    """A router process on a free loopback port; returns ``(process, endpoint)``."""
+    for _ in range(attempts):
+        port = free_port()
+        ep = f"tcp/127.0.0.1:{port}"
+        p = ctx.Process(target=router.process_main, args=([ep], [], None, str(log_dir / "router.log")),
+                        name="pi2-router", daemon=True)
+        p.start()
+        if _wait_listening(port, p):
+            return p, ep
+        stop_processes([p])
+    raise RuntimeError("could not start a local router")
+
+
+def start_workers(ctx, n: int, endpoint: str, log_dir: Path, *, threads: int = 1, run_id: str = "",
+                  prefix: str = "local"):
+    procs = []
+    for i in range(n):
+        cfg = WorkerConfig(connect=[endpoint], worker_id=f"{prefix}-{i}", threads=threads,
+                           runs=(run_id,) if run_id else ())
+        p = ctx.Process(target=worker_service.process_main, args=(cfg, str(log_dir / f"worker-{i}.log")),
+                        name=f"pi2-worker-{i}", daemon=True)
+        p.start()
+        procs.append(p)
+    return procs
+
+
+def stop_processes(procs, timeout: float = 5.0) -> None:
+    for p in procs:
+        if p.is_alive():
+            p.terminate()
+    t0 = time.monotonic()
+    for p in procs:
+        p.join(max(0.1, timeout - (time.monotonic() - t0)))
+        if p.is_alive():
+            p.kill()
+            p.join(1.0)
+
+
+def run_local(cfg: LearnerConfig, *, workers: int, threads: int = 1, on_learner=None) -> list:
+    """Run a whole learning job on this machine; returns the curve. ``cfg.connect`` is overwritten."""
+    ctx = mp.get_context("spawn")
+    log_dir = cfg.out / "logs"
+    log_dir.mkdir(parents=True, exist_ok=True)
+    procs = []
+    try:
+        rproc, ep = start_router(ctx, log_dir)
+        procs.append(rproc)
+        cfg.connect = [ep]
+        learner = prepare(cfg)
+        if on_learner is not None:
+            on_learner(learner)
+        if threading.current_thread() is threading.main_thread():
+            signal.signal(signal.SIGTERM, lambda *_: learner.stop())
+        log.info("local router on %s; %d workers (threads=%d each); logs in %s", ep, workers, threads, log_dir)
+        procs += start_workers(ctx, workers, ep, log_dir, threads=threads, run_id=cfg.run_id)
+        with progress.ProgressUI(cfg.updates, enabled=cfg.progress) as ui:
+            return learner.run(on_update=ui.update, on_tick=lambda: ui.tick(learner))
+    finally:
+        stop_processes(procs[1:])
+        stop_processes(procs[:1])

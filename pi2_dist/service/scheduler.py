@@ -1,0 +1,244 @@
+"""Sharing one update's rollouts among the live workers: pure bookkeeping, no transport, no clock.
+
+Rules (the determinism of the run never depends on them: a rollout's result is a pure function of
+``(seed, update, index, θ, σ)``, whoever computes it):
+
+- Every assignment is a *ticket*: a worker, some rollout indices of the open update, a deadline.
+  Only the ticket's own worker can complete it, once; a result for a voided ticket is *late* and is
+  dropped (counted), so no rollout is ever counted twice.
+- Pending rollouts are split evenly among eligible workers (task supported, free capacity; a worker
+  with concurrency 1 gets one rollout at a time).
+- A worker whose token vanishes loses its tickets at once; a ticket past its deadline is voided and
+  its worker is marked *stalled* (used again only when no one else can take work, with a doubled
+  deadline) until it delivers something. Voided rollouts go back to the pending pool.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .codec import Result
+from .keys import Capabilities
+
+
+@dataclass
+class Ticket:
+    ticket: int
+    worker: str
+    indices: tuple[int, ...]
+    issued: float
+    deadline: float  # absolute, same clock as ``now``
+    state: str = "active"  # active | done | voided
+
+
+@dataclass
+class Row:
+    """One accepted rollout: q ``(N,)``, its terminal cost and what the worker reported."""
+
+    q: np.ndarray
+    phi: float
+    status: str
+    reason: str
+    metrics: dict[str, float]
+    start: float
+    end: float
+    worker: str
+
+
+@dataclass
+class WorkerState:
+    caps: Capabilities
+    stalled: bool = False
+    penalty: int = 0  # consecutive missed deadlines: the next deadline is doubled this many times
+    declined: bool = False  # refused this run's task
+    est: float | None = None  # seconds per rollout, measured (None: not yet)
+    rollouts: int = 0  # rollouts accepted from it
+
+
+@dataclass
+class Stats:
+    reassigned: int = 0  # rollouts taken back from a worker (lost, stalled or declined)
+    expired: int = 0  # tickets past their deadline
+    lost: int = 0  # workers whose token vanished while they held work
+    late: int = 0  # results for voided tickets (dropped)
+    dropped: dict[str, int] = field(default_factory=dict)
+
+
+class Scheduler:
+    """Bookkeeping of one run's updates.
+
+    Args:
+        task: the task name (workers must advertise it).
+        n_steps: N, the length of q rows a result must carry.
+        deadline_min: the smallest deadline of a ticket, seconds.
+        slack: a ticket's deadline is at least ``slack × n × (measured seconds per rollout)``.
+        rollout_time: expected seconds per rollout before any is measured (robots: the movement).
+    """
+
+    def __init__(self, task: str, n_steps: int, *, deadline_min: float = 5.0, slack: float = 4.0,
+                 rollout_time: float = 0.01, robot_time: float = 0.0) -> None:
+        self.task = task
+        self.n_steps = n_steps
+        self.deadline_min = float(deadline_min)
+        self.slack = float(slack)
+        self.rollout_time = float(rollout_time)
+        self.robot_time = float(robot_time)
+        self.workers: dict[str, WorkerState] = {}
+        self.tickets: dict[int, Ticket] = {}
+        self.next_ticket = 1
+        self.update = -1
+        self.order: dict[int, int] = {}  # rollout index -> position in the batch
+        self.pending: set[int] = set()
+        self.done: dict[int, Row] = {}
+        self.stats = Stats()
+
+    # --- membership ----------------------------------------------------------------------------
+    def worker_up(self, caps: Capabilities) -> None:
+        w = self.workers.get(caps.worker)
+        if w is None:
+            self.workers[caps.worker] = WorkerState(caps)
+        else:
+            w.caps = caps
+
+    def worker_down(self, worker: str) -> int:
+        """Forget a worker; returns how many of its rollouts went back to the pool."""
+        if worker not in self.workers:
+            return 0
+        del self.workers[worker]
+        n = self._void(lambda t: t.worker == worker)
+        if n:
+            self.stats.lost += 1
+        return n
+
+    def alive(self) -> list[Capabilities]:
+        return [w.caps for w in self.workers.values()]
+
+    def eligible_count(self) -> int:
+        return sum(1 for w in self.workers.values() if w.caps.supports(self.task) and not w.declined)
+
+    # --- an update ---------------------------------------------------------------------------------
+    def begin(self, update: int, indices) -> None:
+        """Open update ``update`` with rollouts ``indices`` (older tickets become stale)."""
+        for t in self.tickets.values():
+            if t.state == "active":
+                t.state = "voided"
+        self.tickets.clear()
+        self.update = int(update)
+        self.order = {int(i): k for k, i in enumerate(indices)}
+        self.pending = set(self.order)
+        self.done = {}
+
+    @property
+    def complete(self) -> bool:
+        return len(self.done) == len(self.order)
+
+    def inflight(self, worker: str) -> int:
+        return sum(len(t.indices) for t in self.tickets.values() if t.state == "active" and t.worker == worker)
+
+    def _deadline(self, w: WorkerState, n: int) -> float:
+        est = w.est if w.est is not None else (self.robot_time if w.caps.kind == "robot" else self.rollout_time)
+        if w.caps.kind == "robot":
+            est = max(est, self.robot_time)
+        return max(self.deadline_min, self.slack * n * est) * 2.0 ** min(w.penalty, 6)
+
+    def assign(self, now: float) -> list[Ticket]:
+        """New tickets for the pending rollouts (possibly none)."""
+        if not self.pending:
+            return []
+        cands = [w for w in self.workers.values() if w.caps.supports(self.task) and not w.declined]
+        free = {w.caps.worker: w.caps.concurrency - self.inflight(w.caps.worker) for w in cands}
+        cands = [w for w in cands if free[w.caps.worker] > 0]
+        fresh = [w for w in cands if not w.stalled]
+        cands = fresh or cands
+        if not cands:
+            return []
+        cands.sort(key=lambda w: (self.inflight(w.caps.worker), w.caps.worker))
+        queue = sorted(self.pending, key=self.order.__getitem__)
+        out = []
+        for k, w in enumerate(cands):
+            if not queue:
+                break
+            share = min(math.ceil(len(queue) / (len(cands) - k)), free[w.caps.worker])
+            take, queue = tuple(queue[:share]), queue[share:]
+            t = Ticket(self.next_ticket, w.caps.worker, take, now, now + self._deadline(w, len(take)))
+            self.next_ticket += 1
+            self.tickets[t.ticket] = t
+            self.pending.difference_update(take)
+            out.append(t)
+        return out
+
+    def expire(self, now: float) -> list[Ticket]:
+        """Void the tickets past their deadline; their workers become stalled."""
+        late = [t for t in self.tickets.values() if t.state == "active" and now > t.deadline]
+        for t in late:
+            w = self.workers.get(t.worker)
+            if w is not None:
+                w.stalled = True
+                w.penalty += 1
+            self.stats.expired += 1
+        gone = {t.ticket for t in late}
+        self._void(lambda t: t.ticket in gone)
+        return late
+
+    def decline(self, worker: str, ticket: int) -> bool:
+        t = self.tickets.get(ticket)
+        if t is None or t.worker != worker or t.state != "active":
+            return False
+        w = self.workers.get(worker)
+        if w is not None:
+            w.declined = True
+        self._void(lambda x: x is t)
+        return True
+
+    def _void(self, pred) -> int:
+        n = 0
+        for t in self.tickets.values():
+            if t.state == "active" and pred(t):
+                t.state = "voided"
+                self.pending.update(t.indices)
+                n += len(t.indices)
+        self.stats.reassigned += n
+        return n
+
+    # --- results -------------------------------------------------------------------------------------
+    def accept(self, r: Result, now: float) -> str | None:
+        """Take a (validated) result of this run; returns None, or the reason it was dropped."""
+        w = self.workers.get(r.worker)
+        if w is not None:
+            w.stalled = False  # it is alive and delivering, late or not
+        if r.update != self.update:
+            return "stale" if r.update < self.update else "future"
+        t = self.tickets.get(r.ticket)
+        if t is None:
+            return "unknown_ticket"
+        if t.worker != r.worker:
+            return "wrong_worker"
+        if t.state == "done":
+            return "duplicate"
+        if t.state == "voided":
+            self.stats.late += 1
+            return "late"
+        if tuple(r.indices) != t.indices:
+            return "mismatch"
+        if r.q.shape[1] != self.n_steps:
+            return "shape"
+        if any(i in self.done for i in t.indices):  # cannot happen by construction; refuse anyway
+            return "duplicate"
+        t.state = "done"
+        for k, i in enumerate(t.indices):
+            self.done[i] = Row(r.q[k], float(r.phi[k]), r.status[k], r.reason[k],
+                               {m: float(v[k]) for m, v in r.metrics.items()}, float(r.start[k]), float(r.end[k]),
+                               r.worker)
+        if w is not None:
+            w.penalty = 0
+            w.rollouts += len(t.indices)
+            per = max(now - t.issued, 0.0) / len(t.indices)
+            w.est = per if w.est is None else 0.7 * w.est + 0.3 * per
+        return None
+
+    def rows(self) -> list[tuple[int, Row]]:
+        """Accepted rollouts in batch order (call when :attr:`complete`)."""
+        return sorted(self.done.items(), key=lambda kv: self.order[kv[0]])

@@ -1,0 +1,260 @@
+"""The worker process: serves rollouts to any learner on the Zenoh network (``pi2 worker``).
+
+It advertises itself with a liveliness token carrying its capabilities, listens to the job broadcasts
+(θ, σ and the seeds, once per update) and to its own assignments (rollout indices under a ticket),
+regenerates the noise from the seeds, simulates its share as one batch and publishes the costs.
+Zenoh callbacks only decode, validate and queue; the simulation runs on the worker's main thread.
+A worker can join at any time: an assignment for a job it has not seen makes it query the learner's
+current job. It never exits because the router went away; Zenoh reconnects and re-declares it.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import queue
+import re
+import signal
+import socket
+import threading
+import time
+from collections import OrderedDict
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import zenoh
+
+from pi2_dist.core import registry
+from pi2_dist.core.task import Task
+from pi2_dist.service import codec, keys
+from pi2_dist.service.session import guarded, make_config, open_session, put
+from pi2_dist.worker.execute import run_rollouts
+
+log = logging.getLogger("pi2.worker")
+
+
+def default_worker_id() -> str:
+    host = re.sub(r"[^A-Za-z0-9_.-]", "-", socket.gethostname())[:40] or "host"
+    return f"{host}-{os.getpid()}"
+
+
+@dataclass
+class WorkerConfig:
+    connect: list[str]
+    worker_id: str = field(default_factory=default_worker_id)
+    threads: int = 1
+    kind: str = "sim"
+    concurrency: int = 1024
+    tasks: tuple[str, ...] = ()  # empty: every registered task
+    zenoh_config: Path | None = None
+    runs: tuple[str, ...] = ()  # empty: serve every run on the network
+    job_timeout: float = 5.0  # seconds to wait for the learner's job queryable
+
+    def validate(self) -> None:
+        keys.check_name("worker id", self.worker_id)
+        if self.threads < 1:
+            raise ValueError(f"--threads must be >= 1, got {self.threads}")
+        for r in self.runs:
+            keys.check_name("run id", r)
+
+
+class Worker:
+    """One worker: a Zenoh session, a token, two subscribers and a loop running assignments."""
+
+    def __init__(self, cfg: WorkerConfig) -> None:
+        cfg.validate()
+        self.cfg = cfg
+        self.tasks = cfg.tasks or tuple(registry.names())
+        unknown = [t for t in self.tasks if t not in registry.names()]
+        if unknown:
+            raise registry.UnknownTaskError(f"unknown task {unknown[0]!r}; known tasks: {', '.join(registry.names())}")
+        self.caps = keys.Capabilities(cfg.worker_id, cfg.kind, cfg.concurrency, self.tasks)
+        self.token_key = keys.worker_token(self.caps)
+        self.rejects = codec.Rejects(log)
+        self.assignments: queue.Queue[codec.Assign] = queue.Queue()
+        self._jobs: OrderedDict[tuple[str, str, int], codec.Job] = OrderedDict()  # (run, epoch, update)
+        self._latest: dict[tuple[str, str], int] = {}  # (run, epoch) -> newest update seen
+        self._lock = threading.Lock()
+        self._built: dict[str, Task] = {}
+        self.stop = threading.Event()
+        self.session: zenoh.Session | None = None
+        self.executed = 0
+
+    # --- callbacks (Zenoh threads): decode, validate, queue ------------------------------------
+    def _on_job(self, sample: zenoh.Sample) -> None:
+        try:
+            job = codec.decode(sample.payload.to_bytes(), codec.Job)
+        except codec.CodecError as e:
+            self.rejects.add(e.reason, e.detail, "job")
+            return
+        if keys.run_of(str(sample.key_expr)) != job.run:
+            self.rejects.add("key", f"job for run {job.run} published on {sample.key_expr}", "job")
+            return
+        if self.cfg.runs and job.run not in self.cfg.runs:
+            return
+        self._remember(job)
+
+    def _remember(self, job: codec.Job) -> None:
+        with self._lock:
+            self._jobs[(job.run, job.epoch, job.update)] = job
+            while len(self._jobs) > 16:
+                self._jobs.popitem(last=False)
+            k = (job.run, job.epoch)
+            self._latest[k] = max(self._latest.get(k, -1), job.update)
+
+    def _on_assign(self, sample: zenoh.Sample) -> None:
+        try:
+            a = codec.decode(sample.payload.to_bytes(), codec.Assign)
+        except codec.CodecError as e:
+            self.rejects.add(e.reason, e.detail, "assign")
+            return
+        if a.worker != self.cfg.worker_id or keys.run_of(str(sample.key_expr)) != a.run:
+            self.rejects.add("foreign", f"assignment for {a.worker}/{a.run} on {sample.key_expr}", "assign")
+            return
+        if self.cfg.runs and a.run not in self.cfg.runs:
+            return
+        self.assignments.put(a)
+
+    # --- main thread --------------------------------------------------------------------------
+    def _job_for(self, a: codec.Assign) -> codec.Job | None:
+        k = (a.run, a.epoch, a.update)
+        with self._lock:
+            job = self._jobs.get(k)
+        if job is not None:
+            return job
+        # joined mid-update (or missed the broadcast): ask the learner for its current job
+        replies = self.session.get(keys.job(a.run), consolidation=zenoh.ConsolidationMode.NONE,
+                                   timeout=self.cfg.job_timeout)
+        for reply in replies:
+            if reply.ok is None:
+                continue
+            try:
+                j = codec.decode(reply.ok.payload.to_bytes(), codec.Job)
+            except codec.CodecError as e:
+                self.rejects.add(e.reason, e.detail, "job reply")
+                continue
+            if j.run == a.run:
+                self._remember(j)
+        with self._lock:
+            return self._jobs.get(k)
+
+    def _stale(self, a: codec.Assign) -> bool:
+        with self._lock:
+            return self._latest.get((a.run, a.epoch), -1) > a.update
+
+    def _task(self, name: str) -> Task:
+        if name not in self._built:
+            self._built[name] = registry.make(name)
+        return self._built[name]
+
+    def _decline(self, a: codec.Assign, reason: str) -> None:
+        log.warning("declining run %s update %d ticket %d: %s", a.run, a.update, a.ticket, reason)
+        msg = codec.Decline(a.run, a.epoch, a.update, self.cfg.worker_id, a.ticket, reason[: codec.MAX_TEXT])
+        put(self.session, keys.result(a.run, self.cfg.worker_id), codec.encode(msg))
+
+    def handle(self, a: codec.Assign) -> None:
+        if self._stale(a):
+            log.info("skipping run %s update %d ticket %d: the learner has moved on", a.run, a.update, a.ticket)
+            return
+        job = self._job_for(a)
+        if job is None:
+            log.warning("run %s update %d: job not available (learner gone?); skipping ticket %d",
+                        a.run, a.update, a.ticket)
+            return
+        if job.task not in self.tasks:
+            return self._decline(a, f"task {job.task} is not served by this worker")
+        try:
+            task = self._task(job.task)
+        except Exception as e:
+            return self._decline(a, f"cannot build task {job.task}: {type(e).__name__}: {e}")
+        lay = task.layout
+        if job.theta.shape != (lay.n_dof, lay.n_basis):
+            return self._decline(a, f"θ shape {job.theta.shape} does not fit task {job.task} ({lay.n_dof},{lay.n_basis})")
+        if not set(a.indices) <= set(job.indices):
+            return self._decline(a, "assignment indices are not rollouts of the job")
+        t0 = time.time()
+        try:
+            res = run_rollouts(task, run_seed=job.seed, update=job.update, theta=job.theta, sigma=job.sigma,
+                               noise_mode=job.noise_mode, indices=list(a.indices), cov_factor=job.cov_factor,
+                               explicit=job.explicit, threads=self.cfg.threads)
+            q, phi, status, reason, metrics = res.q, res.phi, list(res.status), list(res.reason), res.metrics
+        except Exception as e:  # a task bug: report the rollouts as aborted, stay up
+            log.exception("run %s update %d: rollouts raised", a.run, a.update)
+            n = len(a.indices)
+            q, phi = np.zeros((n, lay.n_steps)), np.zeros(n)
+            status, reason, metrics = ["aborted"] * n, [f"{type(e).__name__}: {e}"[:200]] * n, {}
+        t1 = time.time()
+        n = len(a.indices)
+        msg = codec.Result(a.run, a.epoch, a.update, self.cfg.worker_id, a.ticket, a.indices, q, phi, tuple(status),
+                           tuple(r[: codec.MAX_TEXT] for r in reason) if reason else ("",) * n,
+                           {k: np.asarray(v, float) for k, v in metrics.items()},
+                           np.full(n, t0), np.full(n, t1))
+        put(self.session, keys.result(a.run, self.cfg.worker_id), codec.encode(msg))
+        self.executed += n
+        log.info("run %s update %d: %d rollouts %s in %.1f ms", a.run, a.update, n, _span(a.indices), 1e3 * (t1 - t0))
+
+    def run(self) -> int:
+        """Serve until :attr:`stop` is set; returns the number of rollouts executed."""
+        cfg = self.cfg
+        conf = make_config("client", connect=cfg.connect, config_file=cfg.zenoh_config)
+        self.session = open_session(conf, what=f"worker {cfg.worker_id}", endpoints=cfg.connect,
+                                    should_stop=self.stop.is_set)
+        if self.session is None:
+            return 0
+        s = self.session
+        decl = []
+        try:
+            taken = [r for r in s.liveliness().get(keys.worker_prefix(cfg.worker_id), timeout=2.0) if r.ok is not None]
+            if taken:
+                raise RuntimeError(f"worker id {cfg.worker_id!r} is already in use on this network")
+            decl.append(s.declare_subscriber(keys.ALL_JOBS, guarded("job", log)(self._on_job)))
+            decl.append(s.declare_subscriber(keys.all_assign(cfg.worker_id), guarded("assign", log)(self._on_assign)))
+            decl.append(s.liveliness().declare_token(self.token_key))
+            log.info("worker %s up: %s, threads=%d, concurrency=%d, %d tasks", cfg.worker_id, cfg.kind, cfg.threads,
+                     cfg.concurrency, len(self.tasks))
+            while not self.stop.is_set():
+                try:
+                    a = self.assignments.get(timeout=0.2)
+                except queue.Empty:
+                    continue
+                self.handle(a)
+        finally:
+            for d in reversed(decl):
+                try:
+                    d.undeclare()
+                except Exception:
+                    log.exception("undeclare failed")
+            s.close()
+            log.info("worker %s stopped after %d rollouts", cfg.worker_id, self.executed)
+        return self.executed
+
+
+def _span(indices) -> str:
+    ids = list(indices)
+    if len(ids) > 2 and ids[1:] == list(range(ids[1], ids[1] + len(ids) - 1)):
+        return f"[{ids[0]}, {ids[1]}..{ids[-1]}]" if ids[0] == -1 else f"[{ids[0]}..{ids[-1]}]"
+    return str(ids)
+
+
+def serve(cfg: WorkerConfig) -> int:
+    """Run a worker in this process until SIGTERM/SIGINT (the ``pi2 worker`` entry point)."""
+    w = Worker(cfg)
+
+    def on_term(signum, frame):
+        w.stop.set()
+
+    signal.signal(signal.SIGTERM, on_term)
+    try:
+        return w.run()
+    except KeyboardInterrupt:
+        w.stop.set()
+        return w.executed
+
+
+def process_main(cfg: WorkerConfig, log_path: str | None = None, level: int = logging.INFO) -> None:
+    """Entry point of a spawned worker process (``pi2 local``): logs to ``log_path``."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent stops us with SIGTERM
+    handlers = [logging.FileHandler(log_path)] if log_path else None
+    logging.basicConfig(level=level, format="%(asctime)s %(name)s %(levelname)s %(message)s", handlers=handlers)
+    serve(cfg)
