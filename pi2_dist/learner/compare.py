@@ -1,0 +1,216 @@
+"""``pi2 compare`` and ``pi2 sweep``: several updaters × seeds on one task, and their summary.
+
+Layout of a compare directory::
+
+    DIR/compare.json                    config + per-algorithm summary (see :func:`summarize`)
+    DIR/<algo>/seed<k>/curve.csv        learning curve (pi2_dist.learner.rundir format)
+    DIR/<algo>/seed<k>/theta.npy        final θ (D,B)
+    DIR/<algo>/seed<k>/run.json         task, algo, seed, settings, wall time
+
+The rollouts are run by an *executor* ``(task, optimizer) -> curve``; :func:`inprocess_executor`
+runs them in this process, :func:`service_executor` through the distributed service
+(``--local-workers W``). Switching is the ``executor`` argument of :func:`run_compare`.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from pi2_dist.core import registry
+from pi2_dist.core.optimizer import CurveRow
+from pi2_dist.core.task import Task
+from pi2_dist.learner.algos import make_optimizer
+from pi2_dist.learner.rundir import write_curve
+from pi2_dist.learner.tuned import tuned_params
+
+#: threshold of "reached the via-point": end-effector error at 300 ms below 1 cm
+THRESHOLD_METRIC = "via_error"
+THRESHOLD = 0.01
+
+Executor = Callable[[Task, object], list[CurveRow]]
+
+
+@dataclass(frozen=True)
+class CompareConfig:
+    """Everything a comparison needs; ``params`` overrides the tuned settings per algorithm
+    (e.g. ``{"reinforce": {"alpha": 0.3, "step": "normalized"}}``)."""
+
+    task: str
+    algos: tuple[str, ...]
+    seeds: tuple[int, ...]
+    updates: int
+    out: Path
+    rollouts: int = 10
+    reuse: int = 5
+    noise: str = "rollout"
+    annealing: str = "linear"
+    params: dict[str, dict] = field(default_factory=dict)
+    threshold: float = THRESHOLD
+    local_workers: int = 0  # 0: in-process; W > 0: through the service with W local workers
+    threads: int = 1
+
+
+def inprocess_executor(task: Task, opt, *, threads: int = 1) -> list[CurveRow]:
+    from pi2_dist.learner.inprocess import run_inprocess
+
+    return run_inprocess(task, opt, threads=threads)
+
+
+def algo_settings(cfg: CompareConfig, algo: str) -> dict:
+    """Optimizer keyword arguments of ``algo`` in this comparison (shared ones + tuned + overrides)."""
+    kw = dict(n_updates=cfg.updates, n_rollouts=cfg.rollouts, n_reuse=cfg.reuse, noise_mode=cfg.noise,
+              annealing=cfg.annealing)
+    kw.update(tuned_params(cfg.task, algo))
+    kw.update(cfg.params.get(algo, {}))
+    return kw
+
+
+def run_one(task: Task, algo: str, seed: int, kw: dict, out: Path | None, executor: Executor) -> dict:
+    """One run: build, execute, write the seed directory; returns its per-seed summary."""
+    opt = make_optimizer(algo, task, seed=seed, **kw)
+    t0 = time.perf_counter()
+    curve = executor(task, opt)
+    wall = time.perf_counter() - t0
+    res = seed_summary(curve, THRESHOLD_METRIC, THRESHOLD)
+    res.update(seed=seed, wall_s=wall, skipped_updates=int(getattr(opt, "skipped_updates", 0)))
+    if out is not None:
+        out.mkdir(parents=True, exist_ok=True)
+        write_curve(out / "curve.csv", curve)
+        np.save(out / "theta.npy", opt.theta)
+        meta = {"task": task.name, "algo": algo, "seed": seed, "settings": _jsonable(kw), **res}
+        (out / "run.json").write_text(json.dumps(meta, indent=1))
+    res["_curve"] = curve
+    return res
+
+
+def run_compare(cfg: CompareConfig, *, executor: Executor | None = None,
+                log: Callable[[str], None] | None = None) -> dict:
+    """Run every algorithm on every seed, write the directory, return the ``compare.json`` content."""
+    if executor is None:
+        executor = make_executor(cfg)
+    task = registry.make(cfg.task)
+    cfg.out.mkdir(parents=True, exist_ok=True)
+    results: dict[str, dict] = {}
+    for algo in cfg.algos:
+        kw = algo_settings(cfg, algo)
+        runs = []
+        for seed in cfg.seeds:
+            r = run_one(task, algo, seed, kw, cfg.out / algo / f"seed{seed}", executor)
+            runs.append(r)
+            if log:
+                reach = "not reached" if r["rollouts_to_threshold"] is None else f"{r['rollouts_to_threshold']} rollouts"
+                log(f"{cfg.task} {algo:<9} seed {seed}: cost {r['final_cost']:.4g}, via {100 * r['final_via_error']:.2f} cm, "
+                    f"1 cm after {reach}, {r['wall_s']:.1f} s")
+        results[algo] = summarize(runs, kw)
+    doc = {"task": cfg.task, "config": _jsonable(asdict(cfg)), "threshold": {"metric": THRESHOLD_METRIC,
+           "value": cfg.threshold}, "algos": results}
+    (cfg.out / "compare.json").write_text(json.dumps(doc, indent=1))
+    return doc
+
+
+def make_executor(cfg: CompareConfig) -> Executor:
+    if cfg.local_workers > 0:
+        return service_executor(cfg.local_workers, threads=cfg.threads)
+    return lambda task, opt: inprocess_executor(task, opt, threads=cfg.threads)
+
+
+def service_executor(workers: int, *, threads: int = 1) -> Executor:
+    """Rollouts through the distributed service with ``workers`` local worker processes."""
+    try:
+        from pi2_dist.learner import distributed
+    except ImportError as e:  # the service is optional until it exists
+        raise RuntimeError(f"the distributed service is not available: {e}") from e
+    return distributed.compare_executor(workers, threads=threads)
+
+
+# --- summaries ------------------------------------------------------------------------------------
+def first_below(curve: list[CurveRow], metric: str, threshold: float) -> int | None:
+    """Rollouts executed before the first θ whose ``metric`` is below ``threshold`` (None: never)."""
+    for r in curve:
+        v = r.metrics.get(metric, math.nan)
+        if np.isfinite(v) and v < threshold:
+            return int(r.rollouts)
+    return None
+
+
+def stays_below(curve: list[CurveRow], metric: str, threshold: float) -> int | None:
+    """Rollouts executed before the θ from which ``metric`` stays below ``threshold`` to the end of the
+    run (None: the final θ is not below it). Unlike :func:`first_below`, a lucky passing step of a
+    method that then oscillates does not count."""
+    start = None
+    for r in curve:
+        v = r.metrics.get(metric, math.nan)
+        if np.isfinite(v) and v < threshold:
+            start = int(r.rollouts) if start is None else start
+        else:
+            start = None
+    return start
+
+
+def seed_summary(curve: list[CurveRow], metric: str, threshold: float) -> dict:
+    last = curve[-1]
+    return {"rollouts_to_threshold": first_below(curve, metric, threshold),
+            "rollouts_to_stay": stays_below(curve, metric, threshold), "final_cost": float(last.cost),
+            "final_via_error": float(last.metrics.get(metric, math.nan)), "rollouts": int(last.rollouts)}
+
+
+def summarize(runs: list[dict], settings: dict) -> dict:
+    """Per-algorithm summary: mean/std curves over seeds, rollouts to the threshold, final values."""
+    curves = [r.pop("_curve") for r in runs]
+    n = min(len(c) for c in curves)
+    cost = np.array([[row.cost for row in c[:n]] for c in curves])
+    via = np.array([[row.metrics.get(THRESHOLD_METRIC, math.nan) for row in c[:n]] for c in curves])
+    final_cost = np.array([r["final_cost"] for r in runs])
+    final_via = np.array([r["final_via_error"] for r in runs])
+    wall = np.array([r["wall_s"] for r in runs])
+    return {
+        "settings": _jsonable(settings),
+        "seeds": [r["seed"] for r in runs],
+        "curve": {"rollouts": [int(row.rollouts) for row in curves[0][:n]],
+                  "cost_mean": _lst(cost.mean(0)), "cost_std": _lst(cost.std(0)),
+                  "via_error_mean": _lst(np.nanmean(via, 0)) if np.isfinite(via).any() else None,
+                  "via_error_std": _lst(np.nanstd(via, 0)) if np.isfinite(via).any() else None},
+        "rollouts_to_threshold": reach_stats([r["rollouts_to_threshold"] for r in runs]),
+        "rollouts_to_stay": reach_stats([r["rollouts_to_stay"] for r in runs]),
+        "final_cost": {"mean": float(final_cost.mean()), "std": float(final_cost.std()),
+                       "per_seed": _lst(final_cost)},
+        "final_via_error": {"mean": float(np.nanmean(final_via)) if np.isfinite(final_via).any() else None,
+                            "std": float(np.nanstd(final_via)) if np.isfinite(final_via).any() else None,
+                            "per_seed": _lst(final_via)},
+        "wall_s": {"mean": float(wall.mean()), "total": float(wall.sum()), "per_seed": _lst(wall)},
+        "runs": runs,
+    }
+
+
+def reach_stats(reach: list[int | None]) -> dict:
+    """Per-seed rollouts to the threshold → counts, median (not reached = +∞, so the median exists
+    only when at least half the seeds reached) and the mean over the seeds that reached."""
+    hits = [x for x in reach if x is not None]
+    med = float(np.median([math.inf if x is None else x for x in reach]))
+    return {"per_seed": reach, "reached": len(hits), "of": len(reach), "median": None if math.isinf(med) else med,
+            "mean_of_reached": float(np.mean(hits)) if hits else None}
+
+
+def _lst(a) -> list:
+    return [None if not np.isfinite(x) else float(x) for x in np.asarray(a, float)]
+
+
+def _jsonable(v):
+    if isinstance(v, dict):
+        return {str(k): _jsonable(x) for k, x in v.items()}
+    if isinstance(v, (list, tuple)):
+        return [_jsonable(x) for x in v]
+    if isinstance(v, Path):
+        return str(v)
+    if isinstance(v, np.ndarray):
+        return v.tolist()
+    if isinstance(v, (np.floating, np.integer)):
+        return v.item()
+    return v

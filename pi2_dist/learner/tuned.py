@@ -1,0 +1,24 @@
+"""Learning rates of the policy-gradient baselines, chosen by the sweep in notes/compare.md
+(``pi2 sweep``; seeds 100–102, disjoint from the 10 table seeds 0–9). Each method gets its best
+setting on each arm (never tuned down). The MuJoCo arms ``viapoint-d`` use the setting swept on
+their kinematic twin ``viapoint-kin-d`` (same DMP, cost and σ; the sweep is cheap there).
+"""
+
+from __future__ import annotations
+
+#: task → algo → optimizer keyword arguments
+TUNED: dict[str, dict[str, dict]] = {}
+
+#: used when a task has no sweep entry
+DEFAULTS: dict[str, dict] = {
+    "reinforce": {"alpha": 0.1, "step": "normalized"},
+    "enac": {"alpha": 0.1, "step": "normalized"},
+}
+
+
+def tuned_params(task: str, algo: str) -> dict:
+    """Tuned settings of ``algo`` on ``task`` (falls back to the kinematic twin, then DEFAULTS)."""
+    for name in (task, task.replace("viapoint-", "viapoint-kin-", 1)):
+        if algo in TUNED.get(name, {}):
+            return dict(TUNED[name][algo])
+    return dict(DEFAULTS.get(algo, {}))
