@@ -89,3 +89,19 @@ def test_cli_errors_are_one_line(args, msg, tmp_path):
 def test_plot_rejects_a_directory_that_is_not_a_run(tmp_path):
     r = subprocess.run(PI2 + ["plot", str(tmp_path)], capture_output=True, text=True, timeout=60)
     assert r.returncode == 2 and "not a compare or run directory" in r.stderr
+
+
+def test_compare_through_the_service_equals_in_process(tmp_path):
+    """``--local-workers 2``: real router and worker processes on loopback; the curves are bitwise
+    those of the in-process runner (seeded noise / explicit samples travel, not noise)."""
+    algos = ("pi2", "pi2-cma", "cma-es", "enac")
+    out = tmp_path / "dist"
+    r = subprocess.run(PI2 + ["compare", "--task", "viapoint-kin-2", "--algos", ",".join(algos), "--seeds", "1",
+                              "--updates", "3", "--local-workers", "2", "--no-plots", "--out", str(out)],
+                       capture_output=True, text=True, timeout=180)
+    assert r.returncode == 0, r.stderr[-2000:]
+    dist = json.loads((out / "compare.json").read_text())
+    local = run_compare(CompareConfig(task="viapoint-kin-2", algos=algos, seeds=(0,), updates=3, out=tmp_path / "loc"))
+    for a in algos:
+        assert dist["algos"][a]["curve"]["cost_mean"] == local["algos"][a]["curve"]["cost_mean"], a
+        assert (out / a / "seed0" / "rollouts.csv").is_file()  # written by the distributed learner

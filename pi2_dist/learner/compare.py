@@ -7,9 +7,11 @@ Layout of a compare directory::
     DIR/<algo>/seed<k>/theta.npy        final θ (D,B)
     DIR/<algo>/seed<k>/run.json         task, algo, seed, settings, wall time
 
-The rollouts are run by an *executor* ``(task, optimizer) -> curve``; :func:`inprocess_executor`
-runs them in this process, :func:`service_executor` through the distributed service
-(``--local-workers W``). Switching is the ``executor`` argument of :func:`run_compare`.
+The rollouts are run by an *executor* ``(task, optimizer, run_dir) -> curve``:
+:func:`inprocess_executor` runs them in this process, :class:`ServiceExecutor` through the
+distributed service (``--local-workers W``: one router and W worker processes shared by every
+algorithm and seed; each run is its own learner with its own run id). Switching is the
+``executor`` argument of :func:`run_compare`.
 """
 
 from __future__ import annotations
@@ -34,7 +36,7 @@ from pi2_dist.learner.tuned import tuned_params
 THRESHOLD_METRIC = "via_error"
 THRESHOLD = 0.01
 
-Executor = Callable[[Task, object], list[CurveRow]]
+Executor = Callable[[Task, object, Path], list[CurveRow]]
 
 
 @dataclass(frozen=True)
@@ -57,10 +59,59 @@ class CompareConfig:
     threads: int = 1
 
 
-def inprocess_executor(task: Task, opt, *, threads: int = 1) -> list[CurveRow]:
+def inprocess_executor(task: Task, opt, out: Path | None = None, *, threads: int = 1) -> list[CurveRow]:
     from pi2_dist.learner.inprocess import run_inprocess
 
     return run_inprocess(task, opt, threads=threads)
+
+
+class ServiceExecutor:
+    """Rollouts through the Zenoh service: a local router and ``workers`` worker processes (spawned),
+    shared by all runs of a comparison. Use as a context manager; every call runs one learner."""
+
+    def __init__(self, workers: int, log_dir: Path, *, threads: int = 1) -> None:
+        if workers < 1:
+            raise ValueError(f"need at least one worker, got {workers}")
+        self.workers, self.threads, self.log_dir = int(workers), int(threads), Path(log_dir)
+        self._procs: list = []
+        self.endpoint: str | None = None
+
+    def __enter__(self) -> "ServiceExecutor":
+        import multiprocessing as mp
+
+        from pi2_dist.service.local import start_router, start_workers
+
+        ctx = mp.get_context("spawn")
+        self.log_dir.mkdir(parents=True, exist_ok=True)
+        try:
+            router, self.endpoint = start_router(ctx, self.log_dir)
+            self._procs = [router]
+            self._procs += start_workers(ctx, self.workers, self.endpoint, self.log_dir, threads=self.threads,
+                                         prefix="compare")
+        except BaseException:
+            self.__exit__(None, None, None)
+            raise
+        return self
+
+    def __exit__(self, *exc) -> None:
+        from pi2_dist.service.local import stop_processes
+
+        stop_processes(self._procs[1:])
+        stop_processes(self._procs[:1])
+        self._procs = []
+
+    def __call__(self, task: Task, opt, out: Path) -> list[CurveRow]:
+        import secrets
+
+        from pi2_dist.learner.distributed import DistributedLearner, LearnerConfig
+
+        if self.endpoint is None:
+            raise RuntimeError("ServiceExecutor used outside its `with` block")
+        cfg = LearnerConfig(task=task.name, updates=opt.n_updates, rollouts=opt.K, seed=opt.seed, out=Path(out),
+                            connect=[self.endpoint], algo=opt.algo, reuse=opt.n_reuse, noise=opt.noise_mode,
+                            annealing=opt.annealing, run_id=f"cmp-{opt.algo}-s{opt.seed}-{secrets.token_hex(3)}",
+                            progress=False)
+        return DistributedLearner(cfg, task, opt).run(wait_workers=self.workers)
 
 
 def algo_settings(cfg: CompareConfig, algo: str) -> dict:
@@ -75,15 +126,18 @@ def algo_settings(cfg: CompareConfig, algo: str) -> dict:
 def run_one(task: Task, algo: str, seed: int, kw: dict, out: Path | None, executor: Executor) -> dict:
     """One run: build, execute, write the seed directory; returns its per-seed summary."""
     opt = make_optimizer(algo, task, seed=seed, **kw)
+    if out is not None:
+        out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
-    curve = executor(task, opt)
+    curve = executor(task, opt, out)
     wall = time.perf_counter() - t0
     res = seed_summary(curve, THRESHOLD_METRIC, THRESHOLD)
     res.update(seed=seed, wall_s=wall, skipped_updates=int(getattr(opt, "skipped_updates", 0)))
-    if out is not None:
-        out.mkdir(parents=True, exist_ok=True)
-        write_curve(out / "curve.csv", curve)
-        np.save(out / "theta.npy", opt.theta)
+    if out is not None:  # the distributed learner writes its own (with wall-clock extras)
+        if not (out / "curve.csv").is_file():
+            write_curve(out / "curve.csv", curve)
+        if not (out / "theta.npy").is_file():
+            np.save(out / "theta.npy", opt.theta)
         meta = {"task": task.name, "algo": algo, "seed": seed, "settings": _jsonable(kw), **res}
         (out / "run.json").write_text(json.dumps(meta, indent=1))
     res["_curve"] = curve
@@ -94,7 +148,10 @@ def run_compare(cfg: CompareConfig, *, executor: Executor | None = None,
                 log: Callable[[str], None] | None = None) -> dict:
     """Run every algorithm on every seed, write the directory, return the ``compare.json`` content."""
     if executor is None:
-        executor = make_executor(cfg)
+        if cfg.local_workers > 0:
+            with ServiceExecutor(cfg.local_workers, cfg.out / "logs", threads=cfg.threads) as ex:
+                return run_compare(cfg, executor=ex, log=log)
+        executor = lambda task, opt, out: inprocess_executor(task, opt, out, threads=cfg.threads)  # noqa: E731
     task = registry.make(cfg.task)
     cfg.out.mkdir(parents=True, exist_ok=True)
     results: dict[str, dict] = {}
@@ -113,21 +170,6 @@ def run_compare(cfg: CompareConfig, *, executor: Executor | None = None,
            "value": cfg.threshold}, "algos": results}
     (cfg.out / "compare.json").write_text(json.dumps(doc, indent=1))
     return doc
-
-
-def make_executor(cfg: CompareConfig) -> Executor:
-    if cfg.local_workers > 0:
-        return service_executor(cfg.local_workers, threads=cfg.threads)
-    return lambda task, opt: inprocess_executor(task, opt, threads=cfg.threads)
-
-
-def service_executor(workers: int, *, threads: int = 1) -> Executor:
-    """Rollouts through the distributed service with ``workers`` local worker processes."""
-    try:
-        from pi2_dist.learner import distributed
-    except ImportError as e:  # the service is optional until it exists
-        raise RuntimeError(f"the distributed service is not available: {e}") from e
-    return distributed.compare_executor(workers, threads=threads)
 
 
 # --- summaries ------------------------------------------------------------------------------------
