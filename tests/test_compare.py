@@ -8,7 +8,7 @@ from pathlib import Path
 import pytest
 
 from pi2_dist.core.optimizer import CurveRow
-from pi2_dist.learner.compare import CompareConfig, first_below, run_compare, stays_below
+from pi2_dist.learner.compare import CompareConfig, first_below, markdown_table, run_compare, stays_below
 from pi2_dist.learner.sweep import SweepConfig, run_sweep
 from pi2_dist.learner.tuned import tuned_params
 
@@ -44,6 +44,8 @@ def test_short_comparison_writes_summary_runs_and_plots(tmp_path):
         assert json.loads((seed_dir / "run.json").read_text())["algo"] == algo
     assert doc["algos"]["reinforce"]["settings"]["alpha"] == tuned_params("viapoint-kin-2", "reinforce")["alpha"]
     assert doc["algos"]["cma-es"]["settings"]["n_reuse"] == 5  # the registry forces 0 for cma-es itself
+    table = markdown_table([doc])
+    assert table.count("\n") == 1 + len(ALL) and "| viapoint-kin-2 | enac | not reached (> 40) | — |" in table
     from pi2_dist.plots import plot_dirs
 
     files = plot_dirs([tmp_path, tmp_path / "pi2" / "seed0"], tmp_path / "img", name="t")

@@ -174,7 +174,23 @@ def plot(
     _plot(list(dirs), out or dirs[0], name)
 
 
+def table(
+    dirs: List[Path] = typer.Argument(..., help="compare directories, in the order of the rows"),
+    reference: str = typer.Option("pi2", "--reference", help="algorithm the ratios are taken against"),
+) -> None:
+    """Print the markdown results table of compare directories."""
+    import json
+
+    from pi2_dist.learner.compare import markdown_table
+
+    missing = [d for d in dirs if not (d / "compare.json").is_file()]
+    if missing:
+        fail(f"not a compare directory (no compare.json): {missing[0]}")
+    typer.echo(markdown_table([json.loads((d / "compare.json").read_text()) for d in dirs], reference=reference))
+
+
 def register(app: typer.Typer) -> None:
     app.command("compare")(compare)
+    app.command("table")(table)
     app.command("sweep")(sweep)
     app.command("plot")(plot)

@@ -256,3 +256,41 @@ def _jsonable(v):
     if isinstance(v, (np.floating, np.integer)):
         return v.item()
     return v
+
+
+# --- the results table ------------------------------------------------------------------------------
+def _reach_cell(r: dict, cap: int) -> str:
+    if r["median"] is None:
+        return f"not reached ({r['reached']}/{r['of']})" if r["reached"] else f"not reached (> {cap})"
+    return f"{r['median']:.0f} ({r['reached']}/{r['of']})"
+
+
+def _ratio(num: dict, den: dict, cap: int) -> str:
+    """How many times more rollouts ``num`` needs than ``den`` (medians); a lower bound when
+    ``num`` did not reach the threshold within ``cap`` rollouts."""
+    if den["median"] is None:
+        return "—"
+    if num["median"] is None:
+        return f"> {cap / den['median']:.1f}×"
+    return f"{num['median'] / den['median']:.1f}×"
+
+
+def markdown_table(docs: list[dict], *, reference: str = "pi2") -> str:
+    """One markdown table over compare documents: per task and algorithm, the rollouts to get within
+    the threshold (median over seeds; seeds that reached in brackets), first hit and stays-below,
+    their ratio to ``reference``, final cost and via-point error (mean ± std), wall time per run."""
+    lines = ["| task | algorithm | rollouts to < 1 cm (first hit) | × PI² | rollouts until it stays < 1 cm | × PI² "
+             "| final cost | final via error [cm] | wall per run [s] |",
+             "|---|---|---|---|---|---|---|---|---|"]
+    for doc in docs:
+        ref = doc["algos"].get(reference)
+        for algo, a in doc["algos"].items():
+            cap = a["curve"]["rollouts"][-1]
+            first, stay = a["rollouts_to_threshold"], a["rollouts_to_stay"]
+            r1 = _ratio(first, ref["rollouts_to_threshold"], cap) if ref and algo != reference else ""
+            r2 = _ratio(stay, ref["rollouts_to_stay"], cap) if ref and algo != reference else ""
+            v, c = a["final_via_error"], a["final_cost"]
+            via = "—" if v["mean"] is None else f"{100 * v['mean']:.2f} ± {100 * v['std']:.2f}"
+            lines.append(f"| {doc['task']} | {algo} | {_reach_cell(first, cap)} | {r1} | {_reach_cell(stay, cap)} | {r2} "
+                         f"| {c['mean']:.3g} ± {c['std']:.2g} | {via} | {a['wall_s']['mean']:.1f} |")
+    return "\n".join(lines)
