@@ -43,17 +43,10 @@ def is_run_dir(d: Path) -> bool:
 
 
 def run_task_name(d: Path) -> str | None:
-    """The task of a run directory, from the first of ``run.json``/``config.json``/``meta.json`` naming one."""
-    for name in RUN_META:
-        p = d / name
-        if p.is_file():
-            try:
-                meta = json.loads(p.read_text())
-            except (OSError, ValueError):
-                continue
-            if isinstance(meta, dict) and isinstance(meta.get("task"), str):
-                return meta["task"]
-    return None
+    """The task of a run directory (``pi2 learner``/``pi2 local``'s ``config.toml``, or a ``run.json``,
+    ``config.json`` or ``meta.json`` naming one)."""
+    name = _run_meta(d).get("task")
+    return name if isinstance(name, str) else None
 
 
 def load_compare(d: Path) -> dict:
@@ -203,10 +196,20 @@ def plot_run(d: Path, out_dir: Path) -> list[Path]:
 
 
 def _run_meta(d: Path) -> dict:
+    if (d / "config.toml").is_file():
+        import tomllib
+
+        try:
+            with open(d / "config.toml", "rb") as f:
+                run = tomllib.load(f).get("run", {})
+            if isinstance(run, dict) and "task" in run:
+                return run
+        except (OSError, ValueError):
+            pass
     for name in RUN_META:
         try:
             meta = json.loads((d / name).read_text())
-            if isinstance(meta, dict):
+            if isinstance(meta, dict) and "task" in meta:
                 return meta
         except (OSError, ValueError):
             continue
