@@ -93,6 +93,7 @@ def worker_cmd(
     tasks: Optional[str] = typer.Option(None, "--tasks", help="comma-separated tasks to serve (default: all)"),
     run: list[str] = typer.Option([], "--run", help="serve only these run ids (default: every run)"),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="log warnings only"),
+    delay: float = typer.Option(0.0, "--delay", hidden=True, help="extra seconds per assignment (tests, demos)"),
 ) -> None:
     """Serve rollouts to learners on the Zenoh network (retries until the router appears)."""
     from pi2_dist.worker.service import WorkerConfig, default_worker_id, serve
@@ -114,7 +115,8 @@ def worker_cmd(
             fail(f"unknown task {t!r}; known tasks: {', '.join(registry.names())}")
     cfg = WorkerConfig(connect=_endpoints(list(connect) or list(s.get("connect", [DEFAULT_CONNECT])), "--connect"),
                        worker_id=worker_id or s.get("id") or default_worker_id(), threads=th, kind=kind,
-                       concurrency=conc, tasks=names, zenoh_config=zconf, runs=tuple(run or s.get("run", [])))
+                       concurrency=conc, tasks=names, zenoh_config=zconf, runs=tuple(run or s.get("run", [])),
+                       delay=delay)
     try:
         cfg.validate()
     except ValueError as e:
@@ -140,6 +142,8 @@ def _run_config(config: Optional[Path], flags: dict, *, need_out: bool = True):
     for k in ("task", "updates", "rollouts", "seed", "out"):
         if k not in run:
             fail(f"missing --{k} (give it as a flag or in the [run] table of a --config TOML)")
+    if "reuse" not in run and isinstance(run["rollouts"], int):
+        run["reuse"] = max(0, min(5, run["rollouts"] - 1))  # the authors' 5, or fewer for a small K
     if zconf is not None:
         run["zenoh_config"] = str(zconf)
     try:
@@ -206,7 +210,7 @@ def learner_cmd(
     algo: Optional[str] = typer.Option(None, "--algo", help="optimizer (pi2)"),
     config: Optional[Path] = typer.Option(None, "--config", help="TOML run settings or Zenoh JSON5 file"),
     resume: Optional[Path] = typer.Option(None, "--resume", help="continue the run in this directory"),
-    reuse: Optional[int] = typer.Option(None, "--reuse", help="best rollouts reused from the previous update (5)"),
+    reuse: Optional[int] = typer.Option(None, "--reuse", help="best rollouts reused from the previous update (default min(5, K-1))"),
     noise: Optional[str] = typer.Option(None, "--noise", help=f"noise mode: {', '.join(NOISE_MODES)}"),
     annealing: Optional[str] = typer.Option(None, "--annealing", help=f"σ schedule: {', '.join(ANNEALING)}"),
     run_id: Optional[str] = typer.Option(None, "--run-id", help="run id on the network (default generated)"),
@@ -268,7 +272,7 @@ def local_cmd(
     threads: int = typer.Option(1, "--threads", help="simulation threads per worker"),
     algo: Optional[str] = typer.Option(None, "--algo", help="optimizer (pi2)"),
     config: Optional[Path] = typer.Option(None, "--config", help="TOML run settings"),
-    reuse: Optional[int] = typer.Option(None, "--reuse", help="best rollouts reused from the previous update (5)"),
+    reuse: Optional[int] = typer.Option(None, "--reuse", help="best rollouts reused from the previous update (default min(5, K-1))"),
     noise: Optional[str] = typer.Option(None, "--noise", help=f"noise mode: {', '.join(NOISE_MODES)}"),
     annealing: Optional[str] = typer.Option(None, "--annealing", help=f"σ schedule: {', '.join(ANNEALING)}"),
     deadline: Optional[float] = typer.Option(None, "--deadline", help="smallest per-assignment deadline, s (5)"),

@@ -269,11 +269,26 @@ class DistributedLearner:
     def stop(self) -> None:
         self._stop = True
 
-    def run(self, *, on_update=None, on_tick=None) -> list:
-        """Learn to completion; returns the curve. ``on_update(row, learner)`` after each update."""
+    def _wait_workers(self, n: int, timeout: float) -> None:
+        """Before the first update: wait (at most ``timeout`` s) until ``n`` workers have joined."""
+        t0 = time.monotonic()
+        while len(self.sched.workers) < n and time.monotonic() - t0 < timeout:
+            if self._stop:
+                raise Interrupted()
+            try:
+                kind, obj = self.events.get(timeout=0.05)
+                self._handle(kind, obj, time.monotonic())
+            except queue.Empty:
+                pass
+
+    def run(self, *, on_update=None, on_tick=None, wait_workers: int = 0, wait_timeout: float = 30.0) -> list:
+        """Learn to completion; returns the curve. ``on_update(row, learner)`` after each update;
+        ``wait_workers``: start only when that many workers have joined (or after ``wait_timeout``)."""
         cfg = self.cfg
         cfg.out.mkdir(parents=True, exist_ok=True)
         self._truncate_rollouts()
+        if not (cfg.out / checkpoint.CHECKPOINT).exists():
+            self._save()  # resumable even if stopped before the first update completes
         conf = make_config("client", connect=cfg.connect, config_file=cfg.zenoh_config)
         self.session = open_session(conf, what=f"learner {self.run_id}", endpoints=cfg.connect,
                                     should_stop=lambda: self._stop)
@@ -292,6 +307,7 @@ class DistributedLearner:
             decl.append(s.liveliness().declare_token(keys.learner_token(self.run_id)))
             log.info("learner %s: %s, %s, U=%d K=%d seed=%d on %s", self.run_id, self.task.name, cfg.algo, cfg.updates,
                      cfg.rollouts, cfg.seed, ", ".join(cfg.connect))
+            self._wait_workers(wait_workers, wait_timeout)
             while not self.opt.done:
                 t0 = time.monotonic()
                 b = self.opt.ask()

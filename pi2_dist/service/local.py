@@ -95,7 +95,7 @@ def run_local(cfg: LearnerConfig, *, workers: int, threads: int = 1, on_learner=
         log.info("local router on %s; %d workers (threads=%d each); logs in %s", ep, workers, threads, log_dir)
         procs += start_workers(ctx, workers, ep, log_dir, threads=threads, run_id=cfg.run_id)
         with progress.ProgressUI(cfg.updates, enabled=cfg.progress) as ui:
-            return learner.run(on_update=ui.update, on_tick=lambda: ui.tick(learner))
+            return learner.run(on_update=ui.update, on_tick=lambda: ui.tick(learner), wait_workers=workers)
     finally:
         stop_processes(procs[1:])
         stop_processes(procs[:1])

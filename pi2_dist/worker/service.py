@@ -50,6 +50,7 @@ class WorkerConfig:
     zenoh_config: Path | None = None
     runs: tuple[str, ...] = ()  # empty: serve every run on the network
     job_timeout: float = 5.0  # seconds to wait for the learner's job queryable
+    delay: float = 0.0  # extra seconds per assignment (a slow worker, for tests and demos)
 
     def validate(self) -> None:
         keys.check_name("worker id", self.worker_id)
@@ -174,6 +175,8 @@ class Worker:
         if not set(a.indices) <= set(job.indices):
             return self._decline(a, "assignment indices are not rollouts of the job")
         t0 = time.time()
+        if self.cfg.delay > 0:
+            time.sleep(self.cfg.delay)
         try:
             res = run_rollouts(task, run_seed=job.seed, update=job.update, theta=job.theta, sigma=job.sigma,
                                noise_mode=job.noise_mode, indices=list(a.indices), cov_factor=job.cov_factor,

@@ -1,0 +1,169 @@
+"""The wire codec: round trips are exact, and anything malformed is refused with a reason code,
+never with another exception."""
+
+from __future__ import annotations
+
+import msgpack
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from pi2_dist.service import codec, keys
+from pi2_dist.service.codec import CodecError, decode, encode
+
+
+def job(**kw):
+    d = dict(run="r1", epoch="e1", update=3, task="viapoint-kin-2", algo="pi2", seed=7,
+             theta=np.arange(20.0).reshape(2, 10), sigma=np.array([1.0, 2.0]), noise_mode="rollout",
+             indices=(-1, 0, 1, 2))
+    d.update(kw)
+    return codec.Job(**d)
+
+
+def result(n=3, N=50, **kw):
+    d = dict(run="r1", epoch="e1", update=3, worker="w0", ticket=9, indices=tuple(range(-1, n - 1)),
+             q=np.random.default_rng(0).random((n, N)), phi=np.zeros(n), status=("ok",) * n, reason=("",) * n,
+             metrics={"via_error": np.array([0.1] * (n - 1) + [np.nan])}, start=np.full(n, 10.0),
+             end=np.full(n, 11.0))
+    d.update(kw)
+    return codec.Result(**d)
+
+
+def wire(msg) -> dict:
+    return msgpack.unpackb(encode(msg), raw=False)
+
+
+def pack(d) -> bytes:
+    return msgpack.packb(d, use_bin_type=True)
+
+
+def reason(data, expect=None) -> str:
+    with pytest.raises(CodecError) as e:
+        decode(data, expect)
+    return e.value.reason
+
+
+def test_round_trips_are_exact():
+    j = job(cov_factor=np.eye(10)[None].repeat(2, 0), explicit=np.ones((3, 2, 10)) * np.pi)
+    back = decode(encode(j), codec.Job)
+    assert back.indices == j.indices and back.seed == 7 and back.final is False
+    assert np.array_equal(back.theta, j.theta) and np.array_equal(back.explicit, j.explicit)
+    r = result()
+    rb = decode(encode(r), codec.Result)
+    assert rb.q.tobytes() == r.q.tobytes()  # bitwise
+    assert np.isnan(rb.metrics["via_error"][-1])
+    for m in (codec.Assign("r1", "e1", 0, "w0", 1, (-1, 0), 5.0), codec.Decline("r1", "e1", 0, "w0", 1, "no"),
+              codec.ParamsRequest("r1", "e1", 0, "w0", (0, 1)),
+              codec.Params("r1", "e1", 0, (0,), np.zeros((1, 50, 2, 10)))):
+        assert type(decode(encode(m))) is type(m)
+
+
+def test_arrays_are_explicit_maps_and_no_pickle():
+    d = wire(job())
+    assert d["v"] == codec.PROTOCOL_VERSION and d["type"] == "job"
+    assert d["theta"]["dtype"] == "<f8" and d["theta"]["shape"] == [2, 10] and len(d["theta"]["bytes"]) == 160
+    assert d["cov_factor"] is None
+
+
+@pytest.mark.parametrize("mutate, why", [
+    (lambda d: d.update(v=2), "version"),
+    (lambda d: d.pop("v"), "version"),
+    (lambda d: d.update(type="nope"), "type"),
+    (lambda d: d.pop("seed"), "field"),
+    (lambda d: d.update(update=-1), "field"),
+    (lambda d: d.update(update=1.5), "field"),
+    (lambda d: d.update(update=True), "field"),
+    (lambda d: d.update(run="a/b"), "field"),
+    (lambda d: d.update(noise_mode="loud"), "field"),
+    (lambda d: d.update(indices=[0, 0]), "field"),
+    (lambda d: d.update(indices=[]), "field"),
+    (lambda d: d.update(indices=[-2]), "field"),
+    (lambda d: d["theta"].update(dtype="<f4"), "dtype"),
+    (lambda d: d["theta"].update(shape=[4, 10]), "shape"),
+    (lambda d: d["theta"].update(shape=[2, 10, 1]), "shape"),
+    (lambda d: d["theta"].update(bytes=b"\0" * 8), "shape"),
+    (lambda d: d["theta"].update(bytes=np.full(20, np.nan).tobytes()), "finite"),
+    (lambda d: d["sigma"].update(bytes=np.array([1.0, np.inf]).tobytes()), "finite"),
+    (lambda d: d["sigma"].update(bytes=np.array([1.0, -1.0]).tobytes()), "field"),
+    (lambda d: d.update(explicit={"dtype": "<f8", "shape": [1, 2, 10], "bytes": b"\0" * 160}), "shape"),
+])
+def test_bad_jobs_are_refused_with_a_reason(mutate, why):
+    d = wire(job())
+    mutate(d)
+    assert reason(pack(d), codec.Job) == why
+
+
+@pytest.mark.parametrize("mutate, why", [
+    (lambda d: d["q"].update(shape=[2, 50]), "shape"),
+    (lambda d: d["q"].update(bytes=np.full(150, np.inf).tobytes()), "finite"),
+    (lambda d: d.update(status=["ok", "ok", "fine"]), "field"),
+    (lambda d: d.update(status=["ok"]), "shape"),
+    (lambda d: d["metrics"].update(bad={"dtype": "<f8", "shape": [3], "bytes": np.full(3, np.inf).tobytes()}),
+     "finite"),
+    (lambda d: d["end"].update(bytes=np.full(3, 1.0).tobytes()), "field"),
+    (lambda d: d.update(ticket=-5), "field"),
+    (lambda d: d.update(reason=["x" * 5000, "", ""]), "field"),
+])
+def test_bad_results_are_refused_with_a_reason(mutate, why):
+    d = wire(result())
+    mutate(d)
+    assert reason(pack(d), codec.Result) == why
+
+
+def test_garbage_size_and_type_expectations():
+    assert reason(b"") == "msgpack"
+    assert reason(b"\xc1") == "msgpack"
+    assert reason(pack([1, 2])) == "invalid"
+    assert reason(encode(job())[:-3]) == "msgpack"
+    assert reason(encode(job()), codec.Result) == "type"
+    assert reason(pack({"v": 1, "type": "job", "theta": {"dtype": "<f8", "shape": [100000, 4096], "bytes": b""}})) \
+        in ("shape", "size")
+    big = b"\0" * (codec.MAX_MESSAGE_BYTES + 1)
+    assert reason(big) == "size"
+    assert reason(msgpack.packb(msgpack.ExtType(1, b"x"))) == "msgpack"
+
+
+def test_rejects_counts_by_reason():
+    r = codec.Rejects()
+    for _ in range(3):
+        r.add("stale", "x")
+    r.add("late", "y")
+    assert r.snapshot() == {"stale": 3, "late": 1} and r.total() == 4
+
+
+@settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(st.binary(max_size=400))
+def test_random_bytes_never_escape_as_other_exceptions(data):
+    try:
+        decode(data)
+    except CodecError:
+        pass
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.integers(0, 10_000), st.integers(0, 7))
+def test_bit_flips_and_truncations_are_refused_or_valid(pos, bit):
+    data = bytearray(encode(result()))
+    data[pos % len(data)] ^= 1 << bit
+    for d in (bytes(data), bytes(data[: pos % len(data)])):
+        try:
+            m = decode(d)
+        except CodecError:
+            continue
+        assert isinstance(m, codec.MESSAGES[m.TYPE])  # a flip in a float payload can stay valid
+
+
+def test_worker_tokens_round_trip_and_validate():
+    caps = keys.Capabilities("w-1", "robot", 1, ("viapoint-2", "viapoint-kin-2"))
+    k = keys.worker_token(caps)
+    assert keys.parse_worker_token(k) == caps
+    assert keys.parse_worker_token(k + "/future=1") == caps  # newer workers may add fields
+    for bad in ("pi2/v1/worker/w/kind=tank/concurrency=1/tasks=a", "pi2/v1/worker/w/kind=sim/concurrency=0/tasks=a",
+                "pi2/v1/worker/w/kind=sim/concurrency=1", "pi2/v1/worker/w/kind=sim/concurrency=1/tasks=",
+                "pi2/v1/other/w", "pi2/v1/worker/w/junk"):
+        with pytest.raises(keys.KeyError_):
+            keys.parse_worker_token(bad)
+    assert keys.run_of(keys.result("run-1", "w0")) == "run-1"
+    with pytest.raises(keys.KeyError_):
+        keys.job("a/b")

@@ -1,0 +1,291 @@
+"""Integration tests of the distributed service: real `pi2` processes, real Zenoh on 127.0.0.1 with
+free ports, no mocks. The property: curve.csv's costs are bit-identical to the in-process runner's
+whatever the fleet does (1, 2, 3 workers on two routers, a worker SIGKILLed or joining mid-run, the
+learner killed and resumed, two runs on one router)."""
+
+from __future__ import annotations
+
+import functools
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from pi2_dist.core import registry
+from pi2_dist.learner.algos import make_optimizer
+from pi2_dist.learner.inprocess import run_inprocess
+from pi2_dist.learner.rundir import read_curve
+from pi2_dist.service.session import free_port
+
+PI2 = [sys.executable, "-m", "pi2_dist.cli"]
+KIN = "viapoint-kin-2"
+
+
+@functools.lru_cache(maxsize=None)
+def reference(task: str, updates: int, rollouts: int, seed: int) -> tuple[float, ...]:
+    """The in-process learning curve (costs) the distributed runs must reproduce bit for bit."""
+    t = registry.make(task)
+    opt = make_optimizer("pi2", t, n_updates=updates, n_rollouts=rollouts, n_reuse=min(5, rollouts - 1), seed=seed,
+                         noise_mode="rollout", annealing="linear")
+    run_inprocess(t, opt)
+    return tuple(r.cost for r in opt.curve)
+
+
+def costs(out: Path) -> tuple[float, ...]:
+    return tuple(r["cost"] for r in read_curve(out / "curve.csv"))
+
+
+def rollout_workers(out: Path) -> list[str]:
+    lines = (out / "rollouts.csv").read_text().splitlines()[1:]
+    return [ln.split(",")[2] for ln in lines]
+
+
+def updates_done(out: Path) -> int:
+    try:
+        return max(0, len((out / "curve.csv").read_text().splitlines()) - 1)
+    except FileNotFoundError:
+        return 0
+
+
+def wait_for(pred, timeout: float, what: str, poll: float = 0.02):
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < timeout:
+        v = pred()
+        if v:
+            return v
+        time.sleep(poll)
+    raise AssertionError(f"timed out after {timeout} s waiting for {what}")
+
+
+class Fleet:
+    """Processes of one test; every one of them is killed at the end, whatever happened."""
+
+    def __init__(self, tmp: Path) -> None:
+        self.tmp = tmp
+        self.procs: dict[str, subprocess.Popen] = {}
+
+    def start(self, name: str, *args: str) -> subprocess.Popen:
+        log = open(self.tmp / f"{name}.log", "w")
+        p = subprocess.Popen([*PI2, *args], stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+                             env={**os.environ, "PYTHONUNBUFFERED": "1"})
+        self.procs[name] = p
+        return p
+
+    def log(self, name: str) -> str:
+        return (self.tmp / f"{name}.log").read_text()
+
+    def router(self, name: str = "router", *, connect: str | None = None, port: int | None = None) -> str:
+        port = port or free_port()
+        ep = f"tcp/127.0.0.1:{port}"
+        self.start(name, "router", "--listen", ep, *(["--connect", connect] if connect else []))
+        wait_for(lambda: _listening(port), 15, f"router {name} on {ep}")
+        return ep
+
+    def worker(self, name: str, ep: str, *extra: str) -> subprocess.Popen:
+        return self.start(name, "worker", "--connect", ep, "--id", name, *extra)
+
+    def learner(self, name: str, ep: str, out: Path, *, task: str = KIN, updates: int = 6, rollouts: int = 6,
+                seed: int = 1, extra: tuple[str, ...] = ()) -> subprocess.Popen:
+        return self.start(name, "learner", "--connect", ep, "--task", task, "--updates", str(updates), "--rollouts",
+                          str(rollouts), "--seed", str(seed), "--out", str(out), "--no-progress", *extra)
+
+    def wait(self, name: str, timeout: float = 60) -> int:
+        try:
+            return self.procs[name].wait(timeout)
+        except subprocess.TimeoutExpired:
+            raise AssertionError(f"{name} did not finish in {timeout} s; log:\n{self.log(name)[-3000:]}") from None
+
+    def close(self) -> None:
+        for p in self.procs.values():
+            if p.poll() is None:
+                p.kill()
+        for p in self.procs.values():
+            try:
+                p.wait(10)
+            except subprocess.TimeoutExpired:
+                pass
+
+
+def _listening(port: int) -> bool:
+    try:
+        with socket.create_connection(("127.0.0.1", port), timeout=0.2):
+            return True
+    except OSError:
+        return False
+
+
+@pytest.fixture
+def fleet(tmp_path):
+    f = Fleet(tmp_path)
+    try:
+        yield f
+    finally:
+        f.close()
+
+
+def assert_same_curve(out: Path, task: str, updates: int, rollouts: int, seed: int, log: str = "") -> None:
+    got, want = costs(out), reference(task, updates, rollouts, seed)
+    assert got == want, f"curve differs from the in-process run\n{log[-3000:]}"
+
+
+# --- pi2 local -------------------------------------------------------------------------------------
+@pytest.mark.parametrize("workers", [1, 2])
+def test_local_matches_inprocess(tmp_path, workers):
+    out = tmp_path / "run"
+    p = subprocess.run([*PI2, "local", "--task", KIN, "--workers", str(workers), "--updates", "6", "--rollouts", "8",
+                        "--seed", "3", "--out", str(out), "--no-progress"], capture_output=True, text=True, timeout=90)
+    assert p.returncode == 0, p.stderr
+    assert_same_curve(out, KIN, 6, 8, 3, p.stderr)
+    assert {"curve.csv", "rollouts.csv", "config.toml", "theta.npy", "checkpoint.npz"} <= set(os.listdir(out))
+    names = rollout_workers(out)
+    assert len(names) == 1 + 8 + 5 * (1 + 3) + 1  # eval + K new, then eval + K-reuse, final eval
+    assert set(names) == {f"local-{i}" for i in range(workers)}  # every worker took part
+    header = (out / "curve.csv").read_text().splitlines()[0]
+    assert header.startswith("update,rollouts,cost")
+    assert (out / "rollouts.csv").read_text().startswith("update,index,worker,start,end,status\n")
+
+
+def test_local_mujoco_arm(tmp_path):
+    out = tmp_path / "run"
+    p = subprocess.run([*PI2, "local", "--task", "viapoint-2", "--workers", "2", "--updates", "3", "--rollouts", "6",
+                        "--seed", "0", "--out", str(out), "--no-progress"], capture_output=True, text=True, timeout=90)
+    assert p.returncode == 0, p.stderr
+    assert_same_curve(out, "viapoint-2", 3, 6, 0, p.stderr)
+
+
+# --- fleets ----------------------------------------------------------------------------------------
+def test_three_workers_on_two_routers(fleet, tmp_path):
+    a = fleet.router("router-a")
+    b = fleet.router("router-b", connect=a)
+    fleet.worker("w0", a)
+    fleet.worker("w1", b)
+    fleet.worker("w2", b)
+    out = tmp_path / "run"
+    # the learner is on router A; w1 and w2 reach it only through router B
+    wait_for(lambda: all("up:" in fleet.log(w) for w in ("w0", "w1", "w2")), 30, "workers up")
+    fleet.learner("learner", a, out, updates=6, rollouts=9, seed=2)
+    assert fleet.wait("learner") == 0, fleet.log("learner")
+    assert_same_curve(out, KIN, 6, 9, 2, fleet.log("learner"))
+    assert {"w1", "w2"} & set(rollout_workers(out))
+
+
+def test_sigkilled_worker_mid_run(fleet, tmp_path):
+    ep = fleet.router()
+    w0 = fleet.worker("w0", ep, "--delay", "0.03")
+    fleet.worker("w1", ep, "--delay", "0.03")
+    wait_for(lambda: all("up:" in fleet.log(w) for w in ("w0", "w1")), 30, "workers up")
+    out = tmp_path / "run"
+    fleet.learner("learner", ep, out, updates=20, rollouts=6, seed=4)
+    wait_for(lambda: updates_done(out) >= 4, 60, "4 updates")
+    w0.send_signal(signal.SIGKILL)
+    assert fleet.wait("learner") == 0, fleet.log("learner")
+    assert updates_done(out) == 21
+    assert_same_curve(out, KIN, 20, 6, 4, fleet.log("learner"))
+    assert "worker w0 left" in fleet.log("learner")
+    lines = (out / "rollouts.csv").read_text().splitlines()[1:]
+    assert int(lines[-1].split(",")[0]) == 20 and lines[-1].split(",")[2] == "w1"
+
+
+def test_worker_joining_mid_run(fleet, tmp_path):
+    ep = fleet.router()
+    fleet.worker("w0", ep, "--delay", "0.1")
+    wait_for(lambda: "up:" in fleet.log("w0"), 30, "w0 up")
+    out = tmp_path / "run"
+    fleet.learner("learner", ep, out, updates=30, rollouts=6, seed=5)
+    wait_for(lambda: updates_done(out) >= 3, 60, "3 updates")
+    fleet.worker("w1", ep, "--delay", "0.1")
+    assert fleet.wait("learner") == 0, fleet.log("learner")
+    assert_same_curve(out, KIN, 30, 6, 5, fleet.log("learner"))
+    names = rollout_workers(out)
+    assert "w1" in names and names[0] == "w0"
+
+
+def test_learner_killed_and_resumed_continues_the_same_curve(fleet, tmp_path):
+    ep = fleet.router()
+    fleet.worker("w0", ep, "--delay", "0.03")
+    fleet.worker("w1", ep, "--delay", "0.03")
+    out = tmp_path / "run"
+    lr = fleet.learner("learner", ep, out, updates=16, rollouts=6, seed=6)
+    wait_for(lambda: updates_done(out) >= 5, 60, "5 updates")
+    lr.send_signal(signal.SIGKILL)
+    lr.wait(10)
+    done = updates_done(out)
+    assert 5 <= done < 17
+    fleet.start("resumed", "learner", "--resume", str(out), "--connect", ep, "--no-progress")
+    assert fleet.wait("resumed") == 0, fleet.log("resumed")
+    assert_same_curve(out, KIN, 16, 6, 6, fleet.log("resumed"))
+    # rollouts.csv: one row per rollout of each update, none lost or doubled by the crash
+    ups = [int(ln.split(",")[0]) for ln in (out / "rollouts.csv").read_text().splitlines()[1:]]
+    assert sorted(set(ups)) == list(range(17))
+    assert ups.count(0) == 7 and all(ups.count(u) == 2 for u in range(1, 16)) and ups.count(16) == 1
+
+
+def test_two_runs_share_one_router(fleet, tmp_path):
+    ep = fleet.router()
+    fleet.worker("w0", ep)
+    fleet.worker("w1", ep)
+    a, b = tmp_path / "a", tmp_path / "b"
+    fleet.learner("la", ep, a, updates=8, rollouts=6, seed=7)
+    fleet.learner("lb", ep, b, task="viapoint-kin-10", updates=8, rollouts=6, seed=8)
+    assert fleet.wait("la") == 0, fleet.log("la")
+    assert fleet.wait("lb") == 0, fleet.log("lb")
+    assert_same_curve(a, KIN, 8, 6, 7, fleet.log("la"))
+    assert_same_curve(b, "viapoint-kin-10", 8, 6, 8, fleet.log("lb"))
+    assert "dropped none" in fleet.log("la") and "dropped none" in fleet.log("lb")
+
+
+# --- user experience -------------------------------------------------------------------------------
+def test_worker_and_learner_started_before_the_router_wait_for_it(fleet, tmp_path):
+    port = free_port()
+    ep = f"tcp/127.0.0.1:{port}"
+    out = tmp_path / "run"
+    fleet.worker("w0", ep)
+    fleet.learner("learner", ep, out, updates=3, rollouts=4, seed=9)
+    wait_for(lambda: "no router" in fleet.log("w0") and "no router" in fleet.log("learner"), 30, "retry messages")
+    fleet.router(port=port)
+    assert fleet.wait("learner") == 0, fleet.log("learner")
+    assert_same_curve(out, KIN, 3, 4, 9)
+
+
+def test_learner_without_workers_says_so_waits_and_stops_cleanly_on_ctrl_c(fleet, tmp_path):
+    ep = fleet.router()
+    out = tmp_path / "run"
+    lr = fleet.learner("learner", ep, out, updates=3, rollouts=4, seed=9)
+    wait_for(lambda: "no workers serving" in fleet.log("learner"), 30, "the no-workers message")
+    lr.send_signal(signal.SIGINT)
+    assert fleet.wait("learner", 20) == 130
+    log = fleet.log("learner")
+    assert "Traceback" not in log and "checkpoint kept" in log
+    # a worker arriving later lets the resumed run finish
+    fleet.worker("w0", ep)
+    fleet.start("resumed", "learner", "--resume", str(out), "--connect", ep, "--no-progress")
+    assert fleet.wait("resumed") == 0, fleet.log("resumed")
+    assert_same_curve(out, KIN, 3, 4, 9)
+
+
+@pytest.mark.parametrize("args, needle", [
+    (["learner", "--task", "nope", "--updates", "1", "--rollouts", "2", "--seed", "0", "--out", "X"], "unknown task"),
+    (["learner", "--task", KIN, "--updates", "1", "--rollouts", "0", "--seed", "0", "--out", "X"], "--rollouts"),
+    (["learner", "--task", KIN, "--updates", "1", "--rollouts", "4", "--seed", "0"], "missing --out"),
+    (["learner", "--connect", "tcp/nohost", "--task", KIN, "--updates", "1", "--rollouts", "4", "--seed", "0",
+      "--out", "X"], "bad endpoint"),
+    (["learner", "--resume", "nowhere"], "no checkpoint"),
+    (["local", "--task", "nope", "--workers", "2", "--updates", "1", "--rollouts", "2", "--seed", "0", "--out", "X"],
+     "unknown task"),
+    (["local", "--task", KIN, "--workers", "0", "--updates", "1", "--rollouts", "2", "--seed", "0", "--out", "X"],
+     "--workers"),
+    (["worker", "--tasks", "nope"], "unknown task"),
+    (["worker", "--threads", "0"], "--threads"),
+    (["worker", "--config", "missing.json5"], "cannot read config"),
+    (["router", "--listen", "bogus"], "bad endpoint"),
+])
+def test_bad_input_is_one_line_and_exit_2(tmp_path, args, needle):
+    p = subprocess.run([*PI2, *args], capture_output=True, text=True, timeout=30, cwd=tmp_path)
+    assert p.returncode == 2, (p.stdout, p.stderr)
+    lines = [ln for ln in p.stderr.splitlines() if ln.strip()]
+    assert len(lines) == 1 and lines[0].startswith("pi2: error:") and needle in lines[0], p.stderr

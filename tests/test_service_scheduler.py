@@ -1,0 +1,115 @@
+"""The scheduler's rules without transport: fair shares, concurrency, reassignment on loss and on
+deadline, and late / duplicate / foreign results never counted twice."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from pi2_dist.service import codec
+from pi2_dist.service.keys import Capabilities
+from pi2_dist.service.scheduler import Scheduler
+
+N = 5
+TASK = "viapoint-kin-2"
+
+
+def caps(w, conc=1024, kind="sim", tasks=(TASK,)):
+    return Capabilities(w, kind, conc, tasks)
+
+
+def res(t, worker=None, update=0, indices=None):
+    idx = t.indices if indices is None else indices
+    n = len(idx)
+    q = np.array([[float(i)] * N for i in idx])
+    return codec.Result("r", "e", update, worker or t.worker, t.ticket, tuple(idx), q, np.zeros(n), ("ok",) * n,
+                        ("",) * n, {}, np.zeros(n), np.ones(n))
+
+
+def sched(*workers, indices=range(-1, 10)):
+    s = Scheduler(TASK, N, deadline_min=1.0)
+    for w in workers:
+        s.worker_up(w)
+    s.begin(0, tuple(indices))
+    return s
+
+
+def test_even_shares_in_batch_order():
+    s = sched(caps("a"), caps("b"))
+    ts = s.assign(0.0)
+    assert [t.indices for t in ts] == [tuple(range(-1, 5)), tuple(range(5, 10))]
+    assert s.assign(0.0) == []  # nothing pending
+    for t in ts:
+        assert s.accept(res(t), 0.1) is None
+    assert s.complete
+    assert [i for i, _ in s.rows()] == list(range(-1, 10))
+    assert [r.q[0] for _, r in s.rows()] == [float(i) for i in range(-1, 10)]
+
+
+def test_concurrency_one_gets_one_at_a_time_and_unsupported_workers_get_nothing():
+    s = sched(caps("robot", 1, "robot"), caps("other", tasks=("viapoint-2",)), indices=(-1, 0, 1))
+    ts = s.assign(0.0)
+    assert [(t.worker, t.indices) for t in ts] == [("robot", (-1,))]
+    assert s.assign(0.0) == []
+    s.accept(res(ts[0]), 0.5)
+    (t2,) = s.assign(0.5)
+    assert t2.indices == (0,)
+
+
+def test_lost_worker_share_goes_to_the_others_and_its_late_result_is_dropped():
+    s = sched(caps("a"), caps("b"))
+    ta, tb = s.assign(0.0)
+    assert s.worker_down("a") == len(ta.indices)
+    (tb2,) = s.assign(0.1)
+    assert tb2.worker == "b" and tb2.indices == ta.indices
+    assert s.accept(res(ta), 0.2) == "late"
+    assert s.accept(res(tb), 0.2) is None and s.accept(res(tb2), 0.3) is None
+    assert s.accept(res(tb2), 0.3) == "duplicate"
+    assert s.complete and s.stats.reassigned == len(ta.indices)
+
+
+def test_deadline_reassigns_and_the_stalled_worker_is_used_last():
+    s = sched(caps("a"), caps("b"))
+    ta, tb = s.assign(0.0)
+    assert s.accept(res(tb), 0.5) is None
+    late = s.expire(ta.deadline + 0.01)
+    assert late == [ta] and s.workers["a"].stalled
+    (t,) = s.assign(ta.deadline + 0.02)
+    assert t.worker == "b"  # the fresh worker takes the stalled one's share
+    assert s.accept(res(ta), 2.0) == "late" and s.stats.late == 1
+    assert not s.workers["a"].stalled  # it delivered (late): usable again
+    assert s.accept(res(t), 2.1) is None and s.complete
+
+
+def test_a_lone_stalled_worker_is_retried_with_a_longer_deadline():
+    s = sched(caps("a"))
+    (t1,) = s.assign(0.0)
+    s.expire(t1.deadline + 1)
+    (t2,) = s.assign(t1.deadline + 1)
+    assert t2.worker == "a" and (t2.deadline - t2.issued) == 2 * (t1.deadline - t1.issued)
+
+
+def test_foreign_stale_and_spoofed_results_are_dropped():
+    s = sched(caps("a"), caps("b"))
+    ta, tb = s.assign(0.0)
+    assert s.accept(res(ta, update=1), 0.1) == "future"
+    assert s.accept(res(ta, worker="b"), 0.1) == "wrong_worker"
+    assert s.accept(res(ta, indices=ta.indices[:2]), 0.1) == "mismatch"
+    s.begin(1, (-1, 0))
+    assert s.accept(res(ta), 0.2) == "stale"
+    assert not s.done
+
+
+def test_decline_excludes_the_worker_for_this_run():
+    s = sched(caps("a"), caps("b"))
+    ta, tb = s.assign(0.0)
+    assert s.decline("a", ta.ticket)
+    (t,) = s.assign(0.1)
+    assert t.worker == "b" and s.workers["a"].declined
+
+
+def test_no_worker_no_assignment_then_a_joiner_gets_everything():
+    s = sched()
+    assert s.assign(0.0) == [] and s.eligible_count() == 0
+    s.worker_up(caps("late"))
+    (t,) = s.assign(1.0)
+    assert t.indices == tuple(range(-1, 10))
