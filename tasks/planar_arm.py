@@ -10,7 +10,8 @@ Physics (pinned here, documented in ``docs/results.md``):
 - links of equal length ``length/n`` and mass ``mass/n`` (thin capsules), hinges about z, gravity
   perpendicular to the plane (no work), no contacts;
 - every joint has a rotor inertia (``armature``, a geared motor), which keeps the coupled chain
-  well conditioned: the stiffest servo mode stays below ``h·ω ≈ 0.7`` at ``h = 2 ms`` for 2…50 links;
+  well conditioned: with ω = 100 rad/s the stiffest servo mode stays below ``h·ω ≈ 1.2`` at
+  ``h = 2 ms`` for 2…50 links (semi-implicit Euler is stable below 2);
 - position actuators ``τ_i = kp_i (u_i − q_i) − kv_i q̇_i`` with gains scaled by the inertia each
   joint drives, ``I_i = armature + Σ_{j≥i} m (L²/12 + ((j−i+½) L)²)`` (the outstretched distal
   links): ``kp_i = ω² I_i``, ``kv_i = 2 ζ ω I_i`` (servo bandwidth ω, damping ratio ζ). The
@@ -32,7 +33,7 @@ TEMPLATE = "planar_arm.xml"
 LENGTH = 1.0  # m, whole arm
 MASS = 1.0  # kg, whole arm
 ARMATURE = 0.01  # kg m², per joint
-OMEGA = 60.0  # rad/s, servo bandwidth
+OMEGA = 100.0  # rad/s, servo bandwidth (16 Hz)
 ZETA = 1.0  # servo damping ratio
 TIMESTEP = 0.002  # s
 

@@ -34,12 +34,12 @@ from .viapoint import ViaPointArmBase
 TIMESTEP = planar_arm.TIMESTEP
 SUBSTEPS = 5
 
-# Per-arm weights (see docs/results.md): acc_weight on the realised joint accelerations.
-ARM_DEFAULTS: dict[int, dict] = {
-    2: {},
-    10: {},
-    50: {},
-}
+# Weights (docs/results.md): the kinematic arm's acc_weight (1e-3, here on the realised joint
+# accelerations) and control_weight (1e-8); twice its exploration, σ = 140/√d: the servo low-passes
+# the DMP target (16 Hz bandwidth), so the same σ moves the end effector less than in the
+# kinematic arm, and 70/√d leaves the 50-DOF arm reaching 1 cm only after ~90 updates.
+SIGMA_SCALE = 140.0
+ARMS = (2, 10, 50)
 
 
 class MuJoCoViaPointArm(ViaPointArmBase):
@@ -52,6 +52,7 @@ class MuJoCoViaPointArm(ViaPointArmBase):
                  omega: float = planar_arm.OMEGA, zeta: float = planar_arm.ZETA, **kw) -> None:
         if not isinstance(substeps, int) or substeps < 1:
             raise ValueError(f"substeps must be a positive integer, got {substeps!r}")
+        kw.setdefault("sigma", SIGMA_SCALE / np.sqrt(n_dof))
         super().__init__(n_dof, dt=timestep * substeps, **kw)
         self.name = f"viapoint-{n_dof}"
         self.substeps = substeps
@@ -108,11 +109,11 @@ class MuJoCoViaPointArm(ViaPointArmBase):
 
 
 def make(n_dof: int, **kw) -> MuJoCoViaPointArm:
-    """The registered arm with its pinned per-arm weights (``kw`` overrides them)."""
-    return MuJoCoViaPointArm(n_dof, **{**ARM_DEFAULTS[n_dof], **kw})
+    """The registered arm (``kw`` overrides the pinned defaults)."""
+    return MuJoCoViaPointArm(n_dof, **kw)
 
 
-for _d in ARM_DEFAULTS:
+for _d in ARMS:
     register(
         f"viapoint-{_d}",
         (lambda d=_d: make(d)),

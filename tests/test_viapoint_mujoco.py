@@ -140,3 +140,15 @@ def test_learning_smoke(arm2):
     assert len(costs) == 21 and np.all(np.isfinite(costs))
     assert costs[-1] < 0.1 * costs[0]
     assert curve[-1].metrics["via_error"] < curve[0].metrics["via_error"]
+
+
+@pytest.mark.parametrize("n", [2, 10, 50])
+def test_servos_are_stable_at_the_2ms_step(n):
+    m = planar_arm.load(n)
+    d = mujoco.MjData(m)
+    mujoco.mj_forward(m, d)
+    M = np.zeros((n, n))
+    mujoco.mj_fullM(m, d, M)
+    kp, _ = planar_arm.servo_gains(n)
+    stiffest = np.sqrt(np.max(np.linalg.eigvals(np.linalg.solve(M, np.diag(kp))).real))
+    assert m.opt.timestep * stiffest < 1.5  # semi-implicit Euler needs h·ω < 2

@@ -226,21 +226,23 @@ class Simulator:
             if self._ref_data is None:
                 self._ref_data = mujoco.MjData(m)
             d = self._ref_data
+            warnings, d_ctrl, d_sens = d.warning.number, d.ctrl, d.sensordata  # views into d
+            step, get_state = mujoco.mj_step, mujoco.mj_getState
             for k in range(K):
                 _clear_inputs(m, d)
                 mujoco.mj_setState(m, d, s0[k], FULLPHYSICS)
                 d.qacc_warmstart[:] = 0.0
-                d.warning.number[:] = 0
+                warnings[:] = 0
                 for t in range(S1):
-                    if np.any(d.warning.number):  # stop at the first warning, repeat the state
-                        mujoco.mj_getState(m, d, state[k, t], FULLPHYSICS)
+                    if warnings.any():  # stop at the first warning, repeat the state
+                        get_state(m, d, state[k, t], FULLPHYSICS)
                         state[k, t + 1:] = state[k, t]
-                        sens[k, t:] = d.sensordata
+                        sens[k, t:] = d_sens
                         break
-                    d.ctrl[:] = ext[k, t]
-                    mujoco.mj_step(m, d)
-                    mujoco.mj_getState(m, d, state[k, t], FULLPHYSICS)
-                    sens[k, t] = d.sensordata
+                    d_ctrl[:] = ext[k, t]
+                    step(m, d)
+                    get_state(m, d, state[k, t], FULLPHYSICS)
+                    sens[k, t] = d_sens
         return self._result(state, sens, s0, record_every)
 
     # --- outputs ------------------------------------------------------------------------------
