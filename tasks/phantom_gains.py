@@ -1,0 +1,201 @@
+"""``phantom-gains``: a 3-DOF Phantom-like arm learns its trajectory *and* its gain schedule (Figs. 3–4).
+
+Model: :mod:`tasks.phantom_model`. Policy: 6 DMP DOFs — DOFs 0–2 the joint targets ``q_des`` (rad),
+DOFs 3–5 the proportional gains in log units, ``y = log10 K_p`` (so one control-cost matrix ``R``
+fits both: a unit of θ moves either a joint target or a gain by a similar relative amount). The
+servo of joint j applies ``K_p (q_des − q) + K_d (q̇_des − q̇)`` with ``K_p = 10^clip(y, 1, 3)``
+(10…1000 Nm/rad) and ``K_d = ξ √K_p`` (``ξ`` = :data:`XI`); open loop through affine-gain actuators.
+
+Movement: 1.0 s from ``Q_START`` to ``Q_GOAL`` (a yaw sweep); the tip must pass the via-point
+``FK(Q_VIA)`` at ``t = 0.5 s``. Initial policy: θ = 0 for the trajectory (the DMP's smooth
+start→goal movement, which misses the via-point by ~18 cm) and constant gains ``K_p = 10^1.2 ≈ 16``.
+
+Why gains matter here: every rollout is executed with the same controls for three payloads at the
+tip (:data:`PAYLOADS`, 0/0.4/0.8 kg — the arm does not know what it carries) and the via-point and goal
+terms are averaged over them. In a deterministic simulation one payload could be compensated
+exactly by reshaping ``q_des``; with several, only stiffness reduces the spread, so PI² has to
+trade compliance against accuracy where accuracy is asked for — the situation of Buchli et al. 2011.
+
+Costs (:class:`GainScheduleCost`, from recorded signals)::
+
+    q_t   = W_GAIN · Σ_j K_p,j(t) / K_max                         compliance: low gains
+    q_via = W_VIA · |tip(t_via) − via|²                             (at the via-point step)
+    φ     = W_GOAL · |tip(T) − FK(Q_GOAL)|² + W_GOAL_VEL · |q̇(T)|²
+    control: ½ θᵀRθ per step, R = CONTROL_WEIGHT · I (the learner adds it)
+
+Metrics: ``via_error`` (m), ``goal_error`` (m), ``gain_ratio`` (mean K_p over all joints within
+±:data:`WINDOW` s of the via-point time, divided by the mean outside that window), ``mean_gain``.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from pi2_dist.core.dmp import DMP, Trajectory
+from pi2_dist.core.registry import register
+from pi2_dist.core.task import Layout, Signals, Task
+
+from . import phantom_model as pm
+
+DURATION, DT = 1.0, 0.01
+SUBSTEPS = int(round(DT / pm.TIMESTEP))
+N_BASIS = 10
+Q_START = np.array([-0.6, 0.4, -1.0])
+Q_GOAL = np.array([0.6, 0.4, -1.0])
+Q_VIA = np.array([0.0, 0.8, -1.2])
+VIA_TIME = 0.5
+WINDOW = 0.1
+LOG_K0 = 1.2
+LOG_KMIN, LOG_KMAX = 1.0, 3.0
+XI = 0.4  # K_d = XI·sqrt(K_p), in sqrt(kg m²)
+
+PAYLOADS = (0.0, 0.4, 0.8)  # kg at the tip; every rollout runs once per payload (costs averaged)
+
+W_GAIN = 30.0
+W_VIA = 1e7
+W_GOAL = 1e4
+W_GOAL_VEL = 10.0
+CONTROL_WEIGHT = 1e-7
+
+
+def forward_kinematics(q: np.ndarray) -> np.ndarray:
+    """Tip position ``(...,3)`` for joint angles ``q (...,3)`` (yaw, shoulder, elbow)."""
+    q0, q1, q2 = q[..., 0], q[..., 1], q[..., 2]
+    r = pm.L1 * np.cos(q1) + pm.L2 * np.cos(q1 + q2)
+    z = pm.L1 * np.sin(q1) + pm.L2 * np.sin(q1 + q2)
+    return np.stack([r * np.cos(q0), r * np.sin(q0), z], axis=-1)
+
+
+VIA_POINT = forward_kinematics(Q_VIA)
+GOAL_POINT = forward_kinematics(Q_GOAL)
+
+
+def gains(y_log: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``K_p, K_d`` (same shape as ``y_log``) from the gain DMP output in log10 units."""
+    kp = 10.0 ** np.clip(y_log, LOG_KMIN, LOG_KMAX)
+    return kp, XI * np.sqrt(kp)
+
+
+class GainScheduleCost:
+    """Cost terms from the signals ``tip (K,N,P,3)`` (P payloads), ``kp (K,N,3)``, ``qvel (K,N,P,3)``."""
+
+    def __init__(self, dt: float = DT) -> None:
+        self.dt = float(dt)
+        self.via_step = int(round(VIA_TIME / dt)) - 1  # outputs are at times (t+1)·dt
+        t = (np.arange(int(round(DURATION / dt))) + 1) * dt
+        self.window = np.abs(t - VIA_TIME) <= WINDOW + 1e-9
+
+    def __call__(self, s: Signals) -> tuple[np.ndarray, np.ndarray]:
+        q = W_GAIN * np.sum(s["kp"], axis=-1) / 10.0**LOG_KMAX
+        q = q.copy()
+        q[:, self.via_step] += W_VIA * self.via_sq_error(s)
+        goal = np.sum((s["tip"][:, -1] - GOAL_POINT) ** 2, axis=-1).mean(axis=-1)
+        phi = W_GOAL * goal + W_GOAL_VEL * np.sum(s["qvel"][:, -1] ** 2, axis=-1).mean(axis=-1)
+        return q, phi
+
+    def via_sq_error(self, s: Signals) -> np.ndarray:
+        """Squared via-point error ``(K,)``, averaged over the payloads."""
+        return np.sum((s["tip"][:, self.via_step] - VIA_POINT) ** 2, axis=-1).mean(axis=-1)
+
+    def metrics(self, s: Signals) -> dict[str, np.ndarray]:
+        kp = s["kp"]
+        inside = kp[:, self.window].mean(axis=(1, 2))
+        outside = kp[:, ~self.window].mean(axis=(1, 2))
+        via = np.linalg.norm(s["tip"][:, self.via_step] - VIA_POINT, axis=-1)  # (K,P)
+        return {"via_error": via.mean(axis=-1), "via_error_max": via.max(axis=-1),
+                "goal_error": np.linalg.norm(s["tip"][:, -1] - GOAL_POINT, axis=-1).mean(axis=-1),
+                "gain_ratio": inside / outside, "mean_gain": kp.mean(axis=(1, 2))}
+
+
+class PhantomGains(Task):
+    name = "phantom-gains"
+    description = "3-DOF Phantom arm, via-point with learned gain schedule (paper Figs. 3-4), MuJoCo"
+    tags = ("robot", "paper", "mujoco", "variable-impedance")
+    open_loop = True
+
+    def __init__(self, *, sigma_traj: float = 20.0, sigma_gain: float = 150.0) -> None:
+        self.layout = Layout(n_dof=6, n_basis=N_BASIS, duration=DURATION, dt=DT)
+        y0 = np.concatenate([Q_START, np.full(3, LOG_K0)])
+        goal = np.concatenate([Q_GOAL, np.full(3, LOG_K0)])
+        self._dmp = DMP(y0, goal, n_basis=N_BASIS, duration=DURATION, dt=DT)
+        self._cost = GainScheduleCost()
+        self._sigma = np.array([sigma_traj] * 3 + [sigma_gain] * 3, dtype=float)
+        self._sim = None
+
+    def xml(self, payload: float = PAYLOADS[0]) -> str:
+        return pm.model_xml(via_point=tuple(VIA_POINT), payload=payload)
+
+    def model(self, payload: float = PAYLOADS[0]):
+        import mujoco
+
+        return mujoco.MjModel.from_xml_string(self.xml(payload))
+
+    def simulators(self) -> list:
+        """One :class:`~pi2_dist.worker.mjsim.Simulator` per payload."""
+        if self._sim is None:
+            from pi2_dist.worker.mjsim import Simulator
+
+            self._sim = [Simulator(self.model(p)) for p in PAYLOADS]
+        return self._sim
+
+    def initial_qpos(self) -> np.ndarray:
+        return Q_START.copy()
+
+    # --- policy -----------------------------------------------------------------------------
+    def dmp(self) -> DMP:
+        return self._dmp
+
+    def sigma0(self) -> np.ndarray:
+        return self._sigma.copy()
+
+    def control_cost_matrix(self) -> np.ndarray:
+        return CONTROL_WEIGHT * np.eye(N_BASIS)
+
+    # --- execution ----------------------------------------------------------------------------
+    def controls(self, traj: Trajectory) -> np.ndarray:
+        """Actuator controls per simulation step ``(K, N·SUBSTEPS, 9)``: for each joint
+        ``(ff, K_p, K_d)`` with ``ff = K_p q_des + K_d q̇_des`` (DMP output held 10 ms)."""
+        y = np.nan_to_num(traj.y, nan=0.0, posinf=0.0, neginf=0.0)
+        yd = np.nan_to_num(traj.yd, nan=0.0, posinf=0.0, neginf=0.0)
+        kp, kd = gains(y[..., 3:])
+        ff = kp * y[..., :3] + kd * yd[..., :3]
+        u = np.stack([ff, kp, kd], axis=-1).reshape(y.shape[0], y.shape[1], 9)
+        return np.repeat(u, SUBSTEPS, axis=1)
+
+    def execute(self, traj: Trajectory, *, threads: int = 1) -> tuple[Signals, np.ndarray]:
+        u = self.controls(traj)
+        runs = [sim.run(u, state0=sim.initial_state(qpos=self.initial_qpos()), threads=threads,
+                        record_every=SUBSTEPS) for sim in self.simulators()]
+        kp, _ = gains(traj.y[..., 3:])
+        signals = {"tip": np.stack([r.sensor("tip_pos") for r in runs], axis=2),  # (K,N,P,3)
+                   "qpos": np.stack([r.qpos for r in runs], axis=2),
+                   "qvel": np.stack([r.qvel for r in runs], axis=2),
+                   "q_des": traj.y[..., :3], "kp": kp}
+        ok = np.all([r.ok for r in runs], axis=0)
+        ok &= np.all(np.isfinite(traj.y), axis=(1, 2)) & np.all(np.isfinite(traj.yd), axis=(1, 2))
+        return signals, ok
+
+    def render_spec(self, theta: np.ndarray):
+        """``(model, state0, ctrl (S,nu), camera)`` of the noiseless rollout of ``theta (D,B)``
+        with the heaviest payload."""
+        sim = self.simulators()[-1]
+        traj = self._dmp.run(np.asarray(theta, float)[None])
+        return sim.model, sim.initial_state(qpos=self.initial_qpos()), self.controls(traj)[0], "side"
+
+    # --- cost -------------------------------------------------------------------------------
+    def cost(self, signals: Signals) -> tuple[np.ndarray, np.ndarray]:
+        return self._cost(signals)
+
+    def metrics(self, signals: Signals) -> dict[str, np.ndarray]:
+        return self._cost.metrics(signals)
+
+    # --- figures ------------------------------------------------------------------------------
+    def plot_run(self, run_dir: Path, out_dir: Path) -> list[Path]:
+        from .robot_plots import plot_phantom_run
+
+        return plot_phantom_run(self, Path(run_dir), Path(out_dir))
+
+
+register("phantom-gains", PhantomGains, description=PhantomGains.description, tags=PhantomGains.tags)

@@ -1,0 +1,222 @@
+"""``quadruped-gap``: a 12-DOF quadruped learns to jump over a gap in the floor (paper Fig. 2).
+
+Model: :mod:`tasks.quadruped_model` (MJCF generated in code; loads offline). Policy: one DMP per
+joint (12 DOF), its output is the target of the joint's PD position servo; the servos' torque is
+clamped to ±8 Nm. The DMP runs at ``dt = 10 ms`` for 1 s; MuJoCo steps at 2 ms (the target is held
+for 5 steps), open loop, batched with :class:`pi2_dist.worker.mjsim.Simulator`.
+
+The hand-made start (:func:`hand_jump`): a crouch-then-extend profile as keyframes of the hip and knee
+targets (front and hind legs separately), linearly interpolated at 10 ms; θ₀ is the least-squares fit
+of the DMP (start = goal = the standing pose) to that target trajectory (:func:`fit_theta`, exact
+because the DMP output is affine in θ). Its push was tuned down by hand until the jump *barely*
+crosses: the front legs land beyond the gap, the hind feet on the edge.
+
+Costs (:class:`GapJumpCost`, from recorded signals only — a robot recording the same signals reuses
+it): per step, effort ``Σ τ²/(12 τ_max²)`` and a tilt term ``1 − z_trunk·ẑ``, and a heavy term
+``W_PIT · depth`` for every 10 ms in which any tracked body point (feet, knees, trunk corners) is
+below the floor's top, i.e. in the gap — touching the pit bottom or the edge's face; terminal:
+``−W_DIST · jump distance`` (trunk x travel, m), ``W_LAND`` per m a foot rests short of the far
+edge (+2 cm), and final tilt and crouch. Metrics: ``jump_distance`` (m), ``clears_gap`` (1 when no
+body point ever entered the gap, all four feet are beyond it at the end and the trunk is upright),
+``hind_margin`` (m beyond the far edge of the rearmost foot at the end), ``in_gap`` (s spent with a
+body point in the gap).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from pi2_dist.core.dmp import DMP, Trajectory
+from pi2_dist.core.registry import register
+from pi2_dist.core.task import Layout, Signals, Task
+
+from . import quadruped_model as qm
+
+GAP = 0.10  # m
+START_X = -0.20  # trunk x at rest: front feet 8 cm before the edge
+STAND = np.tile([0.0, -0.6, 1.2], 4)  # (12,) abduction, hip, knee per leg (FL FR HL HR)
+DURATION, DT = 1.0, 0.01
+SUBSTEPS = int(round(DT / qm.TIMESTEP))
+N_BASIS = 15
+POINTS = [f"{leg}_{p}_pos" for leg in qm.LEGS for p in ("knee", "foot")] + [f"corner{i}_pos" for i in range(4)]
+FEET = [f"{leg}_foot_pos" for leg in qm.LEGS]
+
+# cost weights (pinned; see docs/results.md)
+W_EFFORT = 1.0
+W_TILT = 5.0
+W_PIT = 2000.0  # per m of depth below the floor, per 10 ms step
+W_DIST = 500.0  # per m of jump
+W_LAND = 2000.0  # per m a foot stops short of the far edge (+2 cm)
+W_FINAL_TILT = 1000.0
+W_FINAL_SPEED = 200.0  # per m/s of trunk speed at the end (landed and settled)
+W_FINAL_HEIGHT = 500.0  # per m the trunk ends below 0.18 m (fallen or crouched)
+CONTROL_WEIGHT = 1e-9
+
+# Hand-made jump keyframes: (time s, hip, knee) for the front (F) and the hind (H) legs.
+HAND_JUMP = {
+    "F": [(0.0, -0.6, 1.2), (0.25, -1.23, 2.10), (0.28, 0.28, 0.84), (0.40, -0.88, 1.37), (1.0, -0.6, 1.2)],
+    "H": [(0.0, -0.6, 1.2), (0.25, -1.23, 2.10), (0.28, 0.79, 1.12), (0.42, -0.88, 1.37), (1.0, -0.6, 1.2)],
+}
+
+
+def hand_jump(keys: dict = HAND_JUMP, n_steps: int = int(round(DURATION / DT)), dt: float = DT) -> np.ndarray:
+    """Target joint trajectory ``(N,12)`` at times ``(t+1)·dt`` from hip/knee keyframes."""
+    t = (np.arange(n_steps) + 1) * dt
+    out = np.tile(STAND, (n_steps, 1))
+    for li, leg in enumerate(qm.LEGS):
+        kf = np.array(keys[leg[0]], dtype=float)
+        out[:, 3 * li + 1] = np.interp(t, kf[:, 0], kf[:, 1])
+        out[:, 3 * li + 2] = np.interp(t, kf[:, 0], kf[:, 2])
+    return out
+
+
+def fit_theta(dmp: DMP, target: np.ndarray, ridge: float = 1e-9) -> np.ndarray:
+    """θ ``(D,B)`` whose DMP output is the least-squares fit of ``target (N,D)``.
+
+    The output is affine in θ and the unit responses are the same for every DOF, so this is one
+    ``(N,B)`` least-squares problem with ``D`` right-hand sides.
+    """
+    D, B, N = dmp.n_dof, dmp.n_basis, dmp.n_steps
+    free = dmp.run(np.zeros((D, B))).y[0]  # (N,D)
+    unit = DMP(np.zeros(B), np.zeros(B), n_basis=B, duration=dmp.duration, dt=dmp.dt,
+               alpha_z=dmp.alpha_z, beta_z=dmp.beta_z, alpha_x=dmp.alpha_x, tau=dmp.tau)
+    # response of y to θ = e_b, for all b at once (B "DOFs", each driven by one kernel)
+    A = unit.integrate((unit.g[None] * 1.0)).y[0]  # (N,B): column b = response to kernel b
+    lhs = A.T @ A + ridge * np.trace(A.T @ A) * np.eye(B)
+    return np.linalg.solve(lhs, A.T @ (target - free)).T
+
+
+class GapJumpCost:
+    """Cost terms of the gap jump from recorded signals (see the module docstring).
+
+    Signals: ``trunk_pos (K,N,3)``, ``trunk_z (K,N,3)`` (trunk z axis in the world), ``low_z (K,N)``
+    (lowest tracked body point over the step's substeps, m), ``feet_x (K,N,4)``, ``torque (K,N,12)``.
+    """
+
+    def __init__(self, *, gap: float = GAP, start_x: float = START_X, dt: float = DT) -> None:
+        self.gap, self.start_x, self.dt = float(gap), float(start_x), float(dt)
+
+    def distance(self, s: Signals) -> np.ndarray:
+        return s["trunk_pos"][:, -1, 0] - self.start_x
+
+    def __call__(self, s: Signals) -> tuple[np.ndarray, np.ndarray]:
+        tau = s["torque"]
+        q = W_EFFORT * np.sum(tau**2, axis=-1) / (tau.shape[-1] * qm.TORQUE**2)
+        q = q + W_TILT * (1.0 - s["trunk_z"][..., 2])
+        q = q + W_PIT * np.maximum(0.0, -s["low_z"])
+        short = np.maximum(0.0, self.gap + 0.02 - s["feet_x"][:, -1]).sum(axis=-1)
+        phi = (-W_DIST * self.distance(s) + W_LAND * short
+               + W_FINAL_TILT * (1.0 - s["trunk_z"][:, -1, 2])
+               + W_FINAL_HEIGHT * np.maximum(0.0, 0.18 - s["trunk_pos"][:, -1, 2])
+               + W_FINAL_SPEED * np.linalg.norm(s["trunk_vel"][:, -1], axis=-1))
+        return q, phi
+
+    def metrics(self, s: Signals) -> dict[str, np.ndarray]:
+        in_gap = np.sum(s["low_z"] < -0.005, axis=1) * self.dt
+        hind = np.min(s["feet_x"][:, -1], axis=-1) - self.gap
+        upright = s["trunk_z"][:, -1, 2] > 0.9
+        speed = np.linalg.norm(s["trunk_vel"][:, -1], axis=-1)
+        clears = (in_gap == 0) & (hind > 0) & upright & (speed < 0.3)
+        return {"jump_distance": self.distance(s), "clears_gap": clears.astype(float),
+                "hind_margin": hind, "in_gap": in_gap, "final_speed": speed}
+
+
+class QuadrupedGap(Task):
+    name = "quadruped-gap"
+    description = "12-DOF quadruped jumps a gap (paper Fig. 2), MuJoCo"
+    tags = ("robot", "paper", "mujoco", "quadruped")
+    open_loop = True
+
+    def __init__(self, *, gap: float = GAP, sigma: float = 60.0) -> None:
+        self.gap = float(gap)
+        self.layout = Layout(n_dof=12, n_basis=N_BASIS, duration=DURATION, dt=DT)
+        self._dmp = DMP(STAND, STAND, n_basis=N_BASIS, duration=DURATION, dt=DT)
+        self._theta0 = fit_theta(self._dmp, hand_jump())
+        self._cost = GapJumpCost(gap=self.gap)
+        self._sigma = float(sigma)
+        self._sim = None
+
+    # --- model ------------------------------------------------------------------------------
+    def xml(self) -> str:
+        return qm.model_xml(gap=self.gap, start_x=START_X)
+
+    def model(self):
+        import mujoco
+
+        return mujoco.MjModel.from_xml_string(self.xml())
+
+    def simulator(self):
+        if self._sim is None:
+            from pi2_dist.worker.mjsim import Simulator
+
+            self._sim = Simulator(self.model())
+        return self._sim
+
+    def initial_qpos(self) -> np.ndarray:
+        m = self.simulator().model
+        qpos = m.qpos0.copy()
+        qpos[7:] = STAND
+        return qpos
+
+    # --- policy -----------------------------------------------------------------------------
+    def dmp(self) -> DMP:
+        return self._dmp
+
+    def initial_theta(self) -> np.ndarray:
+        return self._theta0.copy()
+
+    def sigma0(self) -> np.ndarray:
+        return np.full(12, self._sigma)
+
+    def control_cost_matrix(self) -> np.ndarray:
+        return CONTROL_WEIGHT * np.eye(N_BASIS)
+
+    # --- execution ----------------------------------------------------------------------------
+    def controls(self, traj: Trajectory) -> np.ndarray:
+        """Servo targets per simulation step ``(K, N·SUBSTEPS, 12)`` (DMP output held 10 ms)."""
+        y = np.nan_to_num(traj.y, nan=0.0, posinf=0.0, neginf=0.0)
+        return np.repeat(y, SUBSTEPS, axis=1)
+
+    def execute(self, traj: Trajectory, *, threads: int = 1) -> tuple[Signals, np.ndarray]:
+        sim = self.simulator()
+        K, N, _ = traj.y.shape
+        s0 = sim.initial_state(qpos=self.initial_qpos())
+        res = sim.run(self.controls(traj), state0=s0, threads=threads, record_every=1)
+        last = np.arange(SUBSTEPS - 1, N * SUBSTEPS, SUBSTEPS)  # state at the end of each DMP step
+        pts = np.stack([res.sensor(p) for p in POINTS], axis=2)  # (K,S,P,3)
+        low_z = np.min(pts[..., 2], axis=2).reshape(K, N, SUBSTEPS).min(axis=2)
+        signals = {
+            "trunk_pos": res.sensor("trunk_pos")[:, last],
+            "trunk_z": res.sensor("trunk_z")[:, last],
+            "trunk_vel": res.sensor("trunk_vel")[:, last],
+            "low_z": low_z,
+            "feet_x": np.stack([res.sensor(f)[:, last, 0] for f in FEET], axis=2),
+            "torque": np.concatenate([res.sensor(f"{j}_frc")[:, last] for j in qm.joint_names()], axis=2),
+            "qpos": res.qpos[:, last],
+        }
+        ok = res.ok & np.all(np.isfinite(traj.y), axis=(1, 2))
+        return signals, ok
+
+    def render_spec(self, theta: np.ndarray):
+        """``(model, state0, ctrl (S,nu), camera)`` of the noiseless rollout of ``theta (D,B)``."""
+        sim = self.simulator()
+        traj = self._dmp.run(np.asarray(theta, float)[None])
+        return sim.model, sim.initial_state(qpos=self.initial_qpos()), self.controls(traj)[0], "side"
+
+    # --- cost -------------------------------------------------------------------------------
+    def cost(self, signals: Signals) -> tuple[np.ndarray, np.ndarray]:
+        return self._cost(signals)
+
+    def metrics(self, signals: Signals) -> dict[str, np.ndarray]:
+        return self._cost.metrics(signals)
+
+    # --- figures ------------------------------------------------------------------------------
+    def plot_run(self, run_dir: Path, out_dir: Path) -> list[Path]:
+        from .robot_plots import plot_quadruped_run
+
+        return plot_quadruped_run(self, Path(run_dir), Path(out_dir))
+
+
+register("quadruped-gap", QuadrupedGap, description=QuadrupedGap.description, tags=QuadrupedGap.tags)

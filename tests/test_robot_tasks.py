@@ -1,0 +1,153 @@
+"""The robot tasks of issue 5 (quadruped-gap, phantom-gains) and ``pi2 render``.
+
+Fast: a handful of rollouts per task (the shared conformance test covers the rest of the task
+contract), real MuJoCo, the render command in a real subprocess.
+"""
+
+import ctypes.util
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from pi2_dist.core import registry
+from pi2_dist.worker.execute import rollout_params
+
+ROBOT_TASKS = ("quadruped-gap", "phantom-gains")
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module", params=ROBOT_TASKS)
+def task(request):
+    return registry.make(request.param)
+
+
+def _params(task, seed, K=3, sigma_scale=1.0):
+    return rollout_params(task, run_seed=seed, update=0, theta=task.initial_theta(),
+                          sigma=task.sigma0() * sigma_scale, noise_mode="rollout", indices=list(range(-1, K - 1)))
+
+
+def test_registered_and_models_load(task):
+    assert task.name in registry.names()
+    lay = task.layout
+    assert task.dmp().n_dof == lay.n_dof and task.initial_theta().shape == (lay.n_dof, lay.n_basis)
+    m = task.render_spec(task.initial_theta())[0]
+    assert m.nu > 0 and m.nq > 0
+
+
+def test_costs_finite_deterministic_and_batch_independent(task):
+    p = _params(task, seed=3)
+    a = task.rollout(p)
+    b = task.rollout(p.copy(), threads=2)
+    alone = task.rollout(p[1:2])
+    N = task.layout.n_steps
+    assert a.q.shape == (3, N) and a.phi.shape == (3,)
+    assert a.status == ["ok"] * 3
+    assert np.all(np.isfinite(a.q)) and np.all(np.isfinite(a.phi))
+    np.testing.assert_array_equal(a.q, b.q)  # same seed, other thread count: bitwise
+    np.testing.assert_array_equal(a.phi, b.phi)
+    np.testing.assert_array_equal(alone.q[0], a.q[1])  # alone == in a batch, bitwise
+    np.testing.assert_array_equal(alone.phi[0], a.phi[1])
+    for k, v in a.metrics.items():
+        assert v.shape == (3,), k
+        np.testing.assert_array_equal(v, b.metrics[k])
+
+
+@pytest.mark.filterwarnings("ignore:invalid value:RuntimeWarning", "ignore:overflow:RuntimeWarning")
+def test_diverging_rollout_is_reported_not_raised(task):
+    p = _params(task, seed=4)
+    p[1] = np.nan  # a non-finite policy (e.g. a corrupted θ from a foreign updater)
+    p[2] = np.inf  # an overflowing one
+    res = task.rollout(p)
+    assert res.status[0] == "ok"
+    assert res.status[1] == "diverged" and res.status[2] == "diverged"
+    assert res.reason[1] and np.all(np.isfinite(res.q)) and np.all(np.isfinite(res.phi))
+
+
+def test_cost_code_runs_on_recorded_signals_alone(task):
+    """A robot driver that records the same signals reuses cost() and metrics() unchanged."""
+    traj = task.dmp().run(task.initial_theta()[None])
+    sig, ok = task.execute(traj)
+    recorded = {k: np.array(v) for k, v in sig.items()}  # as if loaded from a log
+    q, phi = task.cost(recorded)
+    q2, phi2 = task.cost(sig)
+    np.testing.assert_array_equal(q, q2)
+    np.testing.assert_array_equal(phi, phi2)
+
+
+def test_quadruped_hand_jump_barely_fails_to_clear():
+    t = registry.make("quadruped-gap")
+    traj = t.dmp().run(t.initial_theta()[None])
+    sig, ok = t.execute(traj)
+    m = t.metrics(sig)
+    assert ok[0]
+    assert 0.25 < m["jump_distance"][0] < 0.5  # front legs land beyond the gap...
+    assert m["clears_gap"][0] == 0.0  # ...but the hind feet stay on the near edge
+    assert m["hind_margin"][0] < 0
+    # the DMP fit reproduces the hand-designed target trajectory
+    from tasks.quadruped_gap import hand_jump
+
+    assert np.sqrt(np.mean((traj.y[0] - hand_jump()) ** 2)) < 0.12  # rad; the 30 ms push corners are smoothed
+
+
+def test_phantom_gain_schedule_is_open_loop_pd():
+    """The affine-gain actuators reproduce K_p (q_des − q) + K_d (q̇_des − q̇) exactly."""
+    import mujoco
+
+    from tasks import phantom_gains as pg
+
+    t = registry.make("phantom-gains")
+    theta = np.zeros((6, t.layout.n_basis))
+    theta[3:, 4] = 300.0  # a gain bump
+    traj = t.dmp().run(theta[None])
+    model, s0, ctrl, _ = t.render_spec(theta)
+    d = mujoco.MjData(model)
+    mujoco.mj_setState(model, d, s0, mujoco.mjtState.mjSTATE_FULLPHYSICS)
+    d.qvel[:] = [0.3, -0.2, 0.1]
+    d.ctrl[:] = ctrl[250]
+    mujoco.mj_forward(model, d)
+    k = 250 // pg.SUBSTEPS
+    kp, kd = pg.gains(traj.y[0, k, 3:])
+    want = kp * (traj.y[0, k, :3] - d.qpos) + kd * (traj.yd[0, k, :3] - d.qvel)
+    got = d.actuator_force.reshape(3, 3).sum(axis=1)
+    np.testing.assert_allclose(got, want, rtol=1e-10, atol=1e-10)
+    assert np.all(kp >= 10 - 1e-9) and np.all(kp <= 1000 + 1e-9)
+
+
+def _gl_backend() -> str | None:
+    if os.environ.get("MUJOCO_GL"):
+        return os.environ["MUJOCO_GL"]
+    if ctypes.util.find_library("OSMesa"):
+        return "osmesa"
+    if ctypes.util.find_library("EGL"):
+        return "egl"
+    return None
+
+
+def test_render_writes_a_small_gif(tmp_path):
+    pytest.importorskip("imageio", reason="pip install -e '.[render]' to test pi2 render")
+    if _gl_backend() is None:
+        pytest.skip("no offscreen GL backend: install libosmesa6 (MUJOCO_GL=osmesa) or an EGL driver")
+    run = tmp_path / "run"
+    run.mkdir()
+    t = registry.make("phantom-gains")
+    np.save(run / "theta.npy", t.initial_theta())
+    (run / "run.json").write_text(json.dumps({"task": "phantom-gains"}))
+    out = tmp_path / "v.gif"
+    pi2 = [sys.executable, "-c", "from pi2_dist.cli import main; main()"]
+    r = subprocess.run(pi2 + ["render", str(run), "--out", str(out), "--width", "96", "--height", "72",
+                              "--fps", "10"], cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    assert out.is_file() and 1000 < out.stat().st_size < 400_000
+    import imageio.v2 as imageio
+
+    frames = imageio.mimread(out)
+    assert len(frames) >= 5 and frames[0].shape[:2] == (72, 96)
+    # a run directory without θ of the asked update is a one-line user error
+    r = subprocess.run(pi2 + ["render", str(run), "--out", str(out), "--update", "7"], cwd=ROOT,
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2 and "no θ of update 7" in r.stderr
