@@ -107,6 +107,11 @@ def test_one_step_qacc_matches_mujoco_qacc():
         np.testing.assert_allclose(res.qacc[0, t], d.qacc, rtol=1e-6, atol=1e-9)
 
 
+def test_empty_batch(sim):
+    for res in (sim.run(np.zeros((0, 4, 2)), threads=2), sim.run_reference(np.zeros((0, 4, 2)))):
+        assert res.qpos.shape == (0, 4, 2) and res.ok.shape == (0,) and res.reason == []
+
+
 def test_initial_state_and_input_checks(sim):
     m = sim.model
     s0 = initial_state(m, qpos=[0.3, -0.2], qvel=[1.0, 0.0])

@@ -200,7 +200,7 @@ class Simulator:
             raise ValueError(f"threads must be a positive integer, got {threads!r}")
         ext, s0 = self._inputs(ctrl, state0, record_every)
         K, S1, _ = ext.shape
-        threads = int(min(threads, K))
+        threads = int(max(1, min(threads, K)))
         with self._lock:
             while len(self._datas) < threads:
                 self._datas.append(mujoco.MjData(self.model))
@@ -210,6 +210,8 @@ class Simulator:
                 pool = self._pools[nthread] = mj_rollout.Rollout(nthread=nthread)
             state = np.empty((K, S1, self.nstate))
             sens = np.empty((K, S1, self.model.nsensordata))
+            if K == 0:  # mujoco.rollout with skip_checks would read model[0] of an empty list
+                return self._result(state, sens, s0, record_every)
             pool.rollout([self.model] * K, self._datas[:threads], s0, ext, control_spec=CTRL_SPEC,
                          skip_checks=True, nstep=S1, state=state, sensordata=sens)
         return self._result(state, sens, s0, record_every)
