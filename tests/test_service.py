@@ -289,3 +289,45 @@ def test_bad_input_is_one_line_and_exit_2(tmp_path, args, needle):
     assert p.returncode == 2, (p.stdout, p.stderr)
     lines = [ln for ln in p.stderr.splitlines() if ln.strip()]
     assert len(lines) == 1 and lines[0].startswith("pi2: error:") and needle in lines[0], p.stderr
+
+
+def _no_double_counting(out: Path) -> None:
+    keys_ = [tuple(ln.split(",")[:2]) for ln in (out / "rollouts.csv").read_text().splitlines()[1:]]
+    assert len(keys_) == len(set(keys_)), "a rollout was counted twice"
+
+
+def test_stalled_worker_loses_its_share_after_the_deadline(fleet, tmp_path):
+    ep = fleet.router()
+    w0 = fleet.worker("w0", ep, "--delay", "0.03")
+    fleet.worker("w1", ep, "--delay", "0.03")
+    wait_for(lambda: all("up:" in fleet.log(w) for w in ("w0", "w1")), 30, "workers up")
+    out = tmp_path / "run"
+    fleet.learner("learner", ep, out, updates=25, rollouts=6, seed=10, extra=("--deadline", "1"))
+    wait_for(lambda: updates_done(out) >= 4, 60, "4 updates")
+    w0.send_signal(signal.SIGSTOP)
+    try:
+        wait_for(lambda: "missed its deadline" in fleet.log("learner"), 20, "the deadline to pass")
+        time.sleep(1.0)
+    finally:
+        w0.send_signal(signal.SIGCONT)
+    assert fleet.wait("learner") == 0, fleet.log("learner")
+    assert_same_curve(out, KIN, 25, 6, 10, fleet.log("learner"))
+    _no_double_counting(out)
+
+
+def test_router_restart_mid_run(fleet, tmp_path):
+    port = free_port()
+    ep = fleet.router(port=port)
+    fleet.worker("w0", ep, "--delay", "0.03")
+    fleet.worker("w1", ep, "--delay", "0.03")
+    out = tmp_path / "run"
+    fleet.learner("learner", ep, out, updates=30, rollouts=6, seed=11)
+    wait_for(lambda: updates_done(out) >= 4, 60, "4 updates")
+    fleet.procs["router"].kill()
+    fleet.procs["router"].wait(10)
+    at = updates_done(out)
+    fleet.router("router2", port=port)
+    assert fleet.wait("learner", 90) == 0, fleet.log("learner")
+    assert at < 31
+    assert_same_curve(out, KIN, 30, 6, 11, fleet.log("learner"))
+    _no_double_counting(out)

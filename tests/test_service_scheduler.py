@@ -113,3 +113,17 @@ def test_no_worker_no_assignment_then_a_joiner_gets_everything():
     s.worker_up(caps("late"))
     (t,) = s.assign(1.0)
     assert t.indices == tuple(range(-1, 10))
+
+
+def test_a_stalled_worker_is_tried_again_after_a_cool_off():
+    s = sched(caps("a"), caps("b"))
+    ta, tb = s.assign(0.0)
+    s.accept(res(tb), 0.1)
+    now = ta.deadline + 0.01
+    s.expire(now)
+    (t,) = s.assign(now)
+    assert t.worker == "b"
+    s.accept(res(t), now + 0.1)
+    s.begin(1, tuple(range(-1, 10)))
+    later = s.workers["a"].retry_at + 0.01
+    assert {t.worker for t in s.assign(later)} == {"a", "b"}

@@ -32,3 +32,60 @@ def load(run_dir: Path) -> tuple[dict[str, np.ndarray], dict]:
         opt_state = {k[len(_OPT):]: z[k] for k in z.files if k.startswith(_OPT)}
         meta = json.loads(str(z["learner_meta"])) if "learner_meta" in z.files else {}
     return opt_state, meta
+
+
+class BackgroundWriter:
+    """Runs file writes on one background thread, so the next update's rollouts overlap them.
+
+    Jobs run in order; a job superseded by a newer one before it started is skipped (each
+    checkpoint supersedes the previous one). :meth:`flush` waits for the last job and re-raises
+    its error, if any.
+    """
+
+    def __init__(self) -> None:
+        import threading
+
+        self._cv = threading.Condition()
+        self._job = None
+        self._busy = False
+        self._error: BaseException | None = None
+        self._closed = False
+        self._thread = threading.Thread(target=self._loop, name="pi2-writer", daemon=True)
+        self._thread.start()
+
+    def submit(self, job) -> None:
+        with self._cv:
+            self._job = job
+            self._cv.notify_all()
+
+    def _loop(self) -> None:
+        while True:
+            with self._cv:
+                while self._job is None and not self._closed:
+                    self._cv.wait()
+                if self._job is None:
+                    return
+                job, self._job, self._busy = self._job, None, True
+            try:
+                job()
+            except BaseException as e:  # reported by flush() on the main thread
+                self._error = e
+            finally:
+                with self._cv:
+                    self._busy = False
+                    self._cv.notify_all()
+
+    def flush(self) -> None:
+        with self._cv:
+            while self._job is not None or self._busy:
+                self._cv.wait()
+        if self._error is not None:
+            e, self._error = self._error, None
+            raise e
+
+    def close(self) -> None:
+        self.flush()
+        with self._cv:
+            self._closed = True
+            self._cv.notify_all()
+        self._thread.join(5.0)

@@ -259,11 +259,22 @@ class DistributedLearner:
     def elapsed(self) -> float:
         return self.elapsed0 + time.monotonic() - self.t_start
 
-    def _save(self) -> None:
-        meta = {"run_id": self.run_id, "extra": {str(k): v for k, v in self.extra.items()},
+    def _snapshot(self):
+        """Everything the checkpoint and curve.csv need, copied now (written in the background)."""
+        meta = {"run_id": self.run_id, "extra": {str(k): dict(v) for k, v in self.extra.items()},
                 "rollout_rows": self.rollout_rows, "elapsed": self.elapsed(), "rollouts_run": self.rollouts_run,
                 "dropped": self.rejects.snapshot(), "reassigned": self.sched.stats.reassigned}
-        checkpoint.save(self.cfg.out, self.opt.state(), meta)
+        state = {k: np.array(v, copy=True) for k, v in self.opt.state().items()}
+        curve, extra, out = list(self.opt.curve), {k: dict(v) for k, v in self.extra.items()}, self.cfg.out
+
+        def write() -> None:
+            write_curve(out / "curve.csv", curve, extra)
+            checkpoint.save(out, state, meta)
+
+        return write
+
+    def _save(self) -> None:
+        self._snapshot()()
 
     # --- the run ---------------------------------------------------------------------------------
     def stop(self) -> None:
@@ -296,6 +307,7 @@ class DistributedLearner:
             raise Interrupted()
         s = self.session
         decl = []
+        writer = checkpoint.BackgroundWriter()
         try:
             if any(r.ok is not None for r in s.liveliness().get(keys.learner_token(self.run_id), timeout=2.0)):
                 raise RuntimeError(f"run id {self.run_id!r} already has a live learner on this network")
@@ -321,10 +333,10 @@ class DistributedLearner:
                 self.extra[row.update] = {"wall": round(self.elapsed(), 6), "update_s": round(dt, 6),
                                           "workers": len(self.sched.workers)}
                 self._write_rollouts(b.update, rows)
-                write_curve(cfg.out / "curve.csv", self.opt.curve, self.extra)
-                self._save()
+                writer.submit(self._snapshot())
                 if on_update is not None:
                     on_update(row, self)
+            writer.flush()
             final = self._batch.theta if self._batch is not None else getattr(self.opt, "theta", None)
             if final is not None:
                 np.save(cfg.out / "theta.npy", np.asarray(final, float))
@@ -333,6 +345,10 @@ class DistributedLearner:
             return self.opt.curve
         finally:
             self._job_bytes = None
+            try:
+                writer.close()  # the last completed update's checkpoint is on disk before we return
+            except Exception:
+                log.exception("writing the run directory failed")
             for d in reversed(decl):
                 try:
                     d.undeclare()

@@ -9,8 +9,10 @@ Rules (the determinism of the run never depends on them: a rollout's result is a
 - Pending rollouts are split evenly among eligible workers (task supported, free capacity; a worker
   with concurrency 1 gets one rollout at a time).
 - A worker whose token vanishes loses its tickets at once; a ticket past its deadline is voided and
-  its worker is marked *stalled* (used again only when no one else can take work, with a doubled
-  deadline) until it delivers something. Voided rollouts go back to the pending pool.
+  its worker is marked *stalled*: used only when no one else can take work, until it delivers
+  something or a cool-off (its doubled deadline) has passed, with a doubled deadline. Voided
+  rollouts go back to the pending pool. (A worker frozen for longer than the Zenoh lease loses its
+  token and comes back as a new member when it resumes.)
 """
 
 from __future__ import annotations
@@ -52,6 +54,7 @@ class Row:
 class WorkerState:
     caps: Capabilities
     stalled: bool = False
+    retry_at: float = 0.0  # a stalled worker is tried again (as a fresh one) from this time on
     penalty: int = 0  # consecutive missed deadlines: the next deadline is doubled this many times
     declined: bool = False  # refused this run's task
     est: float | None = None  # seconds per rollout, measured (None: not yet)
@@ -151,7 +154,7 @@ class Scheduler:
         cands = [w for w in self.workers.values() if w.caps.supports(self.task) and not w.declined]
         free = {w.caps.worker: w.caps.concurrency - self.inflight(w.caps.worker) for w in cands}
         cands = [w for w in cands if free[w.caps.worker] > 0]
-        fresh = [w for w in cands if not w.stalled]
+        fresh = [w for w in cands if not w.stalled or now >= w.retry_at]
         cands = fresh or cands
         if not cands:
             return []
@@ -178,6 +181,7 @@ class Scheduler:
             if w is not None:
                 w.stalled = True
                 w.penalty += 1
+                w.retry_at = now + self._deadline(w, 1)  # cool-off: the (doubled) deadline
             self.stats.expired += 1
         gone = {t.ticket for t in late}
         self._void(lambda t: t.ticket in gone)
