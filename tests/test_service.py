@@ -331,3 +331,66 @@ def test_router_restart_mid_run(fleet, tmp_path):
     assert at < 31
     assert_same_curve(out, KIN, 30, 6, 11, fleet.log("learner"))
     _no_double_counting(out)
+
+
+FOREIGN_WORKER = r'''
+"""A worker written from docs/protocol.md: raw zenoh + msgpack, noise=params (it never regenerates
+noise). Only the simulation itself borrows the task's code, so its curve can be compared bitwise."""
+import queue, sys, time
+import msgpack, numpy as np, zenoh
+
+EP, ME, TASK = sys.argv[1], sys.argv[2], sys.argv[3]
+def arr(a):
+    a = np.ascontiguousarray(a, "<f8")
+    return {"dtype": "<f8", "shape": list(a.shape), "bytes": a.tobytes()}
+def unarr(d):
+    return np.frombuffer(d["bytes"], "<f8").reshape(d["shape"])
+
+conf = zenoh.Config()
+conf.insert_json5("mode", '"client"')
+conf.insert_json5("connect/endpoints", f'["{EP}"]')
+conf.insert_json5("scouting/multicast/enabled", "false")
+s = zenoh.open(conf)
+work = queue.Queue()
+sub = s.declare_subscriber(f"pi2/v1/run/*/assign/{ME}", lambda smp: work.put(msgpack.unpackb(smp.payload.to_bytes())))
+tok = s.liveliness().declare_token(f"pi2/v1/worker/{ME}/kind=sim/concurrency=64/tasks={TASK}/noise=params")
+print("up:", ME, flush=True)
+from pi2_dist.core import registry   # the simulator only
+task = registry.make(TASK)
+while True:
+    a = work.get()
+    req = {"v": 1, "type": "params_request", "run": a["run"], "epoch": a["epoch"], "update": a["update"],
+           "worker": ME, "indices": a["indices"]}
+    p = None
+    for r in s.get(f"pi2/v1/run/{a['run']}/params", payload=msgpack.packb(req),
+                   consolidation=zenoh.ConsolidationMode.NONE, timeout=5):
+        if r.ok is not None:
+            p = unarr(msgpack.unpackb(r.ok.payload.to_bytes())["params"])
+    if p is None:
+        continue
+    t0 = time.time()
+    out = task.rollout(p)
+    t1 = time.time()
+    n = len(a["indices"])
+    res = {"v": 1, "type": "result", "run": a["run"], "epoch": a["epoch"], "update": a["update"], "worker": ME,
+           "ticket": a["ticket"], "indices": a["indices"], "q": arr(out.q), "phi": arr(out.phi),
+           "status": list(out.status), "reason": list(out.reason) or [""] * n,
+           "metrics": {k: arr(v) for k, v in out.metrics.items()}, "start": arr(np.full(n, t0)),
+           "end": arr(np.full(n, t1))}
+    s.put(f"pi2/v1/run/{a['run']}/result/{ME}", msgpack.packb(res), congestion_control=zenoh.CongestionControl.BLOCK)
+'''
+
+
+def test_a_worker_written_from_the_protocol_doc(fleet, tmp_path):
+    ep = fleet.router()
+    script = tmp_path / "foreign_worker.py"
+    script.write_text(FOREIGN_WORKER)
+    log = open(tmp_path / "foreign.log", "w")
+    fleet.procs["foreign"] = subprocess.Popen([sys.executable, str(script), ep, "foreign-0", KIN], stdout=log,
+                                              stderr=subprocess.STDOUT, env={**os.environ, "PYTHONUNBUFFERED": "1"})
+    wait_for(lambda: "up:" in fleet.log("foreign"), 30, "the foreign worker")
+    out = tmp_path / "run"
+    fleet.learner("learner", ep, out, updates=4, rollouts=6, seed=12)
+    assert fleet.wait("learner") == 0, fleet.log("learner") + fleet.log("foreign")
+    assert_same_curve(out, KIN, 4, 6, 12, fleet.log("learner"))
+    assert set(rollout_workers(out)) == {"foreign-0"}

@@ -189,7 +189,10 @@ class DistributedLearner:
             n = self.sched.worker_down(obj.worker)
             log.info("worker %s left%s", obj.worker, f"; {n} rollouts reassigned" if n else "")
         elif kind == "params":
-            self._answer_params(obj)
+            try:
+                self._answer_params(obj)
+            finally:
+                obj.drop()  # finalize the query now (the asker waits for it), not when GC gets to it
 
     def _warn_idle(self, now: float) -> None:
         if self.sched.pending and self.sched.eligible_count() == 0 and now - self.last_warn > 15.0:
