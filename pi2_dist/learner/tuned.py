@@ -6,13 +6,21 @@ their kinematic twin ``viapoint-kin-d`` (same DMP, cost and σ; the sweep is che
 
 from __future__ import annotations
 
-#: task → algo → optimizer keyword arguments
-TUNED: dict[str, dict[str, dict]] = {}
+#: task → algo → optimizer keyword arguments (sweep of 2026-12-13: 7–9 rates per step rule, 3 seeds,
+#: 100 updates, K = 10; the full grid is in notes/compare.md)
+TUNED: dict[str, dict[str, dict]] = {
+    "viapoint-kin-2": {"reinforce": {"alpha": 0.01, "step": "plain"},
+                       "enac": {"alpha": 3e-5, "step": "plain"}},
+    "viapoint-kin-10": {"reinforce": {"alpha": 0.4, "step": "normalized"},
+                        "enac": {"alpha": 0.4, "step": "normalized"}},
+    "viapoint-kin-50": {"reinforce": {"alpha": 1e-3, "step": "plain"},
+                        "enac": {"alpha": 1e-3, "step": "plain"}},
+}
 
 #: used when a task has no sweep entry
 DEFAULTS: dict[str, dict] = {
-    "reinforce": {"alpha": 0.1, "step": "normalized"},
-    "enac": {"alpha": 0.1, "step": "normalized"},
+    "reinforce": {"alpha": 0.4, "step": "normalized"},
+    "enac": {"alpha": 0.4, "step": "normalized"},
 }
 
 
