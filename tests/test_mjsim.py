@@ -63,6 +63,13 @@ def test_fast_path_equals_step_loop_bitwise(sim):
     assert ref.qpos.shape == (6, 40, 2) and ref.sensor("tip").shape == (6, 40, 3)
 
 
+def test_thread_pool_chunking_does_not_matter(sim):
+    c = controls(45, 12, seed=7)  # 45 rollouts on 2 threads: chunks of 2, a remainder chunk
+    ref = sim.run_reference(c)
+    assert_same(sim.run(c, threads=2), ref)
+    assert_same(sim.run(c[:23], threads=2), ref, slice(0, 23), slice(0, 23))
+
+
 def test_batch_composition_does_not_matter(sim):
     c = controls(5, 30, seed=1)
     full = sim.run(c, threads=2)
