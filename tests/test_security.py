@@ -7,6 +7,7 @@ of :func:`pi2_dist.service.secure.router_config`; clients are real sessions in t
 from __future__ import annotations
 
 import json
+import shutil
 import subprocess
 import sys
 import threading
@@ -21,6 +22,8 @@ from pi2_dist.service.secure import (
     CertFiles, acl_config, client_config, make_certs, router_config, secure_local_configs,
 )
 from pi2_dist.service.session import free_port
+
+pytestmark = pytest.mark.skipif(shutil.which("openssl") is None, reason="make-certs.sh needs openssl")
 
 ROUTER_SCRIPT = """
 import sys, time, zenoh
