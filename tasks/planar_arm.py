@@ -24,7 +24,6 @@ import copy
 import xml.etree.ElementTree as ET
 from importlib import resources
 
-import mujoco
 import numpy as np
 
 TEMPLATE = "planar_arm.xml"
@@ -108,6 +107,8 @@ def make_model(n_links: int, *, length: float = LENGTH, mass: float = MASS, arma
     return ET.tostring(root, encoding="unicode")
 
 
-def load(n_links: int, **kw) -> mujoco.MjModel:
-    """Compiled :func:`make_model`."""
+def load(n_links: int, **kw):
+    """Compiled :func:`make_model` (a ``mujoco.MjModel``; mujoco is imported here, not on import)."""
+    import mujoco
+
     return mujoco.MjModel.from_xml_string(make_model(n_links, **kw))

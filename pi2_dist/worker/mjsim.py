@@ -19,7 +19,8 @@ API (kept backward compatible; other tasks build on it)::
 - :class:`SimResult` holds, per rollout and recorded step: ``time (K,T)``, ``qpos (K,T,nq)``,
   ``qvel (K,T,nv)``, ``act (K,T,na)``, ``qacc (K,T,nv)`` (the realised acceleration over the
   recording interval, ``(qvel_j − qvel_{j−1}) / (r·h)`` with ``qvel_{−1}`` the initial velocity;
-  for one step and the Euler integrator this is the step's ``qacc`` up to rounding), and
+  for one step of the Euler integrator without joint damping this is MuJoCo's ``qacc`` up to
+  rounding; implicit integrators realise a damping-corrected acceleration), and
   ``sensordata (K,T,nsensordata)`` evaluated *at the recorded state* (use :meth:`SimResult.sensor`
   with a sensor name, e.g. a ``framepos`` sensor on a site for its position). Sensors depending on
   accelerations or forces see the control of the following step (the last control repeated).
@@ -33,7 +34,7 @@ How the bitwise equality holds: every rollout starts from the same cleared input
 applied forces, mocap, equality activations, zero ``qacc_warmstart``, zero warning counters) and
 its full physics state, whichever MjData or thread runs it, in a batch of any size. Internally one
 extra simulation step is taken (control repeated) so that the sensors of the last recorded state
-exist and a warning raised in the last step is seen.
+exist and a warning raised in the last step is seen (a warning in that extra step counts too).
 
 MuJoCo logs every warning to the console and to ``MUJOCO_LOG.TXT`` in the working directory;
 a worker that expects diverging exploration can silence that with :func:`quiet_mujoco_log`.
