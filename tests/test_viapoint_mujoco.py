@@ -152,3 +152,26 @@ def test_servos_are_stable_at_the_2ms_step(n):
     kp, _ = planar_arm.servo_gains(n)
     stiffest = np.sqrt(np.max(np.linalg.eigvals(np.linalg.solve(M, np.diag(kp))).real))
     assert m.opt.timestep * stiffest < 1.5  # semi-implicit Euler needs h·ω < 2
+
+
+def test_another_process_computes_the_same_bits(arm10):
+    """A worker in another process (spawned, 2 threads) returns the learner's bits."""
+    import hashlib
+    import subprocess
+    import sys
+
+    code = (
+        "import hashlib, numpy as np\n"
+        "from pi2_dist.core import registry\n"
+        "from pi2_dist.worker.execute import run_rollouts\n"
+        "t = registry.make('viapoint-10')\n"
+        "r = run_rollouts(t, run_seed=11, update=3, theta=np.full((10, 10), 5.0), sigma=t.sigma0(),\n"
+        "                 noise_mode='rollout', indices=[-1, 0, 1, 2], threads=2)\n"
+        "print(hashlib.sha256(r.q.tobytes() + r.phi.tobytes()).hexdigest())\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, check=True)
+    from pi2_dist.worker.execute import run_rollouts
+
+    r = run_rollouts(arm10, run_seed=11, update=3, theta=np.full((10, 10), 5.0), sigma=arm10.sigma0(),
+                     noise_mode="rollout", indices=[-1, 0, 1, 2], threads=1)
+    assert out.stdout.strip() == hashlib.sha256(r.q.tobytes() + r.phi.tobytes()).hexdigest()
