@@ -24,8 +24,9 @@ command -v openssl >/dev/null || { echo "make-certs: openssl not found" >&2; exi
 
 DIR="$1"; shift
 DAYS="${PI2_CERT_DAYS:-825}"
-mkdir -p "$DIR"
 umask 077
+mkdir -p "$DIR"
+chmod 700 "$DIR"
 cd "$DIR"
 
 SANS="DNS:localhost,DNS:pi2-router,IP:127.0.0.1"

@@ -303,3 +303,23 @@ def test_secured_run_completes_with_the_same_curve(tmp_path):
     secured = _costs(tmp_path / "secured" / "curve.csv")
     assert len(secured) == 7
     assert secured == _costs(tmp_path / "inprocess" / "curve.csv")
+
+
+def test_pi2_local_secure(tmp_path):
+    """``pi2 local --secure``: the whole run over TLS + user/password + ACL on loopback."""
+    import inspect
+
+    from pi2_dist.service.local import run_local
+
+    if "secure" not in inspect.signature(run_local).parameters:
+        pytest.skip("pi2 local --secure is not wired into run_local yet (hook: /work/notes/deploy.md)")
+    pi2 = str(Path(sys.executable).with_name("pi2"))
+    run = ["--task", "viapoint-kin-10", "--updates", "5", "--rollouts", "8", "--seed", "4"]
+    p = subprocess.run([pi2, "local", "--secure", "--workers", "2", *run, "--out", str(tmp_path / "sec"),
+                        "--no-progress"], capture_output=True, text=True, timeout=120)
+    assert p.returncode == 0, p.stderr[-2000:]
+    assert "tls/127.0.0.1:" in (tmp_path / "sec" / "logs" / "router.log").read_text()
+    assert (tmp_path / "sec" / "secure").stat().st_mode & 0o077 == 0
+    ref = subprocess.run([pi2, "run", *run, "--out", str(tmp_path / "ref")], capture_output=True, text=True, timeout=60)
+    assert ref.returncode == 0, ref.stderr[-2000:]
+    assert _costs(tmp_path / "sec" / "curve.csv") == _costs(tmp_path / "ref" / "curve.csv")

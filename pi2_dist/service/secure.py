@@ -234,6 +234,7 @@ def secure_local_configs(workdir: Path, *, host: str = "127.0.0.1", port: int | 
 
     workdir = Path(workdir)
     workdir.mkdir(parents=True, exist_ok=True)
+    workdir.chmod(0o700)  # certificates, keys and passwords
     certs = make_certs(workdir / "certs", (f"IP:{host}",) if host not in ("127.0.0.1", "localhost") else ())
     endpoint = f"tls/{host}:{port or free_port(host)}"
     router = router_config(certs, listen=[endpoint])
