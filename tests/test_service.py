@@ -394,3 +394,39 @@ def test_a_worker_written_from_the_protocol_doc(fleet, tmp_path):
     assert fleet.wait("learner") == 0, fleet.log("learner") + fleet.log("foreign")
     assert_same_curve(out, KIN, 4, 6, 12, fleet.log("learner"))
     assert set(rollout_workers(out)) == {"foreign-0"}
+
+
+def test_config_toml_with_flags_overriding_it(tmp_path):
+    out = tmp_path / "run"
+    (tmp_path / "run.toml").write_text(f'[run]\ntask = "{KIN}"\nupdates = 50\nrollouts = 5\nseed = 13\n'
+                                       f'out = "{out}"\n')
+    p = subprocess.run([*PI2, "local", "--config", str(tmp_path / "run.toml"), "--workers", "1", "--updates", "3",
+                        "--no-progress"], capture_output=True, text=True, timeout=90)
+    assert p.returncode == 0, p.stderr
+    assert_same_curve(out, KIN, 3, 5, 13, p.stderr)
+    import tomllib
+
+    resolved = tomllib.loads((out / "config.toml").read_text())["run"]
+    assert resolved["updates"] == 3 and resolved["rollouts"] == 5 and resolved["reuse"] == 4 and resolved["run_id"]
+
+
+def test_ctrl_c_on_pi2_local_then_resume_it(tmp_path):
+    out = tmp_path / "run"
+    cmd = [*PI2, "local", "--task", KIN, "--workers", "2", "--updates", "40", "--rollouts", "6", "--seed", "14",
+           "--out", str(out), "--no-progress"]
+    # a terminal's Ctrl-C reaches the whole process group (learner, router and workers)
+    p = subprocess.Popen(cmd, start_new_session=True, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        wait_for(lambda: (out / "checkpoint.npz").exists(), 60, "the run to start")
+        os.killpg(p.pid, signal.SIGINT)
+        log, _ = p.communicate(timeout=30)
+    finally:
+        if p.poll() is None:
+            os.killpg(p.pid, signal.SIGKILL)
+    if p.returncode == 0:
+        pytest.skip("the run finished before Ctrl-C arrived")
+    assert p.returncode == 130 and "Traceback" not in log and "pi2 local --resume" in log, log
+    r = subprocess.run([*PI2, "local", "--resume", str(out), "--workers", "1", "--no-progress"], capture_output=True,
+                       text=True, timeout=90)
+    assert r.returncode == 0, r.stderr
+    assert_same_curve(out, KIN, 40, 6, 14, r.stderr)

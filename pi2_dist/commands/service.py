@@ -181,6 +181,25 @@ def _run_config(config: Optional[Path], flags: dict, *, need_out: bool = True):
     return cfg
 
 
+def _resume_config(resume: Path, given: dict, out: Optional[Path]):
+    """The run in ``resume`` as configured; flags may not change what would change the curve."""
+    from pi2_dist.learner.distributed import read_config
+
+    if not (resume / "checkpoint.npz").is_file() or not (resume / "config.toml").is_file():
+        fail(f"--resume {resume}: no checkpoint.npz and config.toml there")
+    try:
+        cfg = read_config(resume)
+    except Exception as e:
+        fail(f"--resume {resume}: cannot read config.toml: {e}")
+    for k, v in given.items():
+        if v is not None and v != getattr(cfg, k):
+            fail(f"--resume continues the run as configured; --{k.replace('_', '-')} {v} differs from its {getattr(cfg, k)}")
+    if out is not None and out.resolve() != resume.resolve():
+        fail("--resume writes into its own directory; drop --out")
+    cfg.out = resume
+    return cfg
+
+
 def _learn(learner, run_fn) -> None:
     """Run with SIGTERM/Ctrl-C stopping cleanly (the checkpoint of the last update is kept)."""
     from pi2_dist.learner.distributed import Interrupted
@@ -218,24 +237,13 @@ def learner_cmd(
     no_progress: bool = typer.Option(False, "--no-progress", help="log lines instead of a progress bar"),
 ) -> None:
     """Learn a task with rollouts run by workers over Zenoh."""
-    from pi2_dist.learner.distributed import prepare, read_config
+    from pi2_dist.learner.distributed import prepare
     from pi2_dist.service import progress
 
     if resume is not None:
-        if not (resume / "checkpoint.npz").is_file() or not (resume / "config.toml").is_file():
-            fail(f"--resume {resume}: no checkpoint.npz and config.toml there")
-        given = {"task": task, "updates": updates, "rollouts": rollouts, "seed": seed, "algo": algo,
-                 "reuse": reuse, "noise": noise, "annealing": annealing, "run_id": run_id}
-        try:
-            cfg = read_config(resume)
-        except Exception as e:
-            fail(f"--resume {resume}: cannot read config.toml: {e}")
-        for k, v in given.items():
-            if v is not None and v != getattr(cfg, k):
-                fail(f"--resume continues the run as configured; --{k.replace('_', '-')} {v} differs from its {getattr(cfg, k)}")
-        if out is not None and out.resolve() != resume.resolve():
-            fail("--resume writes into its own directory; drop --out")
-        cfg.out = resume
+        cfg = _resume_config(resume, {"task": task, "updates": updates, "rollouts": rollouts, "seed": seed,
+                                      "algo": algo, "reuse": reuse, "noise": noise, "annealing": annealing,
+                                      "run_id": run_id}, out)
         _, zconf = _split_config(config)
         if connect:
             cfg.connect = _endpoints(list(connect), "--connect")
@@ -277,6 +285,7 @@ def local_cmd(
     annealing: Optional[str] = typer.Option(None, "--annealing", help=f"σ schedule: {', '.join(ANNEALING)}"),
     deadline: Optional[float] = typer.Option(None, "--deadline", help="smallest per-assignment deadline, s (5)"),
     no_progress: bool = typer.Option(False, "--no-progress", help="log lines instead of a progress bar"),
+    resume: Optional[Path] = typer.Option(None, "--resume", help="continue the run in this directory"),
 ) -> None:
     """Router + W worker processes + learner on this machine (loopback)."""
     from pi2_dist.service.local import run_local
@@ -285,23 +294,30 @@ def local_cmd(
         fail(f"--workers must be >= 1, got {workers}")
     if threads < 1:
         fail(f"--threads must be >= 1, got {threads}")
-    cfg = _run_config(config, {"task": task, "updates": updates, "rollouts": rollouts, "seed": seed,
-                               "out": str(out) if out else None, "algo": algo, "reuse": reuse, "noise": noise,
-                               "annealing": annealing, "deadline": deadline})
+    if resume is not None:
+        cfg = _resume_config(resume, {"task": task, "updates": updates, "rollouts": rollouts, "seed": seed,
+                                      "algo": algo, "reuse": reuse, "noise": noise, "annealing": annealing}, out)
+        if deadline is not None:
+            cfg.deadline = deadline
+    else:
+        cfg = _run_config(config, {"task": task, "updates": updates, "rollouts": rollouts, "seed": seed,
+                                   "out": str(out) if out else None, "algo": algo, "reuse": reuse, "noise": noise,
+                                   "annealing": annealing, "deadline": deadline})
     cfg.progress = not no_progress
     _setup_logging()
     holder = {}
 
     def go():
-        run_local(cfg, workers=workers, threads=threads, on_learner=lambda lr: holder.setdefault("l", lr))
+        run_local(cfg, workers=workers, threads=threads, on_learner=lambda lr: holder.setdefault("l", lr),
+                  resume=resume is not None)
 
     from pi2_dist.learner.distributed import Interrupted
 
     try:
         go()
     except (KeyboardInterrupt, Interrupted):
-        print(f"pi2: stopped; checkpoint kept in {cfg.out} (continue: pi2 learner --resume {cfg.out} "
-              f"--connect <router>)", file=sys.stderr)
+        print(f"pi2: stopped; checkpoint kept in {cfg.out} (continue: pi2 local --resume {cfg.out} "
+              f"--workers {workers})", file=sys.stderr)
         raise SystemExit(130)
     except RuntimeError as e:
         fail(str(e))

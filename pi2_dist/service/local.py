@@ -77,8 +77,9 @@ def stop_processes(procs, timeout: float = 5.0) -> None:
             p.join(1.0)
 
 
-def run_local(cfg: LearnerConfig, *, workers: int, threads: int = 1, on_learner=None) -> list:
-    """Run a whole learning job on this machine; returns the curve. ``cfg.connect`` is overwritten."""
+def run_local(cfg: LearnerConfig, *, workers: int, threads: int = 1, on_learner=None, resume: bool = False) -> list:
+    """Run a whole learning job on this machine; returns the curve. ``cfg.connect`` is overwritten.
+    ``resume``: continue the run in ``cfg.out`` from its checkpoint."""
     ctx = mp.get_context("spawn")
     log_dir = cfg.out / "logs"
     log_dir.mkdir(parents=True, exist_ok=True)
@@ -87,7 +88,7 @@ def run_local(cfg: LearnerConfig, *, workers: int, threads: int = 1, on_learner=
         rproc, ep = start_router(ctx, log_dir)
         procs.append(rproc)
         cfg.connect = [ep]
-        learner = prepare(cfg)
+        learner = prepare(cfg, resume=resume)
         if on_learner is not None:
             on_learner(learner)
         if threading.current_thread() is threading.main_thread():
