@@ -149,7 +149,7 @@ t0=$SECONDS
 learn calm
 wait_log "$WORK/learner-calm.log" "worker w2 joined" 1 30 || die "w2 (site B) never reached the learner (site A)"
 wait_learner calm
-say "undisturbed run: $UPDATES updates in $((SECONDS - t0)) s; workers: $(cut -d, -f3 "$WORK/calm/rollouts.csv" | sort | uniq -c | tr -s ' \n' ' ')"
+say "undisturbed run: $UPDATES updates in $((SECONDS - t0)) s; workers: $(tail -n +2 "$WORK/calm/rollouts.csv" | cut -d, -f3 | sort | uniq -c | tr -s ' \n' ' ')"
 cut -d, -f3 "$WORK/calm/rollouts.csv" | grep -qx w2 || die "w2 ran no rollouts in the undisturbed run"
 
 # --- 2. cut w2's cable mid-run, bring it back ---------------------------------------------------------
