@@ -227,3 +227,18 @@ def test_shell_scripts_parse():
         p = DEPLOY / sh
         assert os.access(p, os.X_OK), f"{sh} is not executable"
         assert subprocess.run(["bash", "-n", str(p)]).returncode == 0, sh
+
+
+def test_every_pi2_command_in_the_deploy_readme_is_accepted():
+    text = (DEPLOY / "README.md").read_text()
+    blocks = re.findall(r"```bash\n(.*?)```", text, re.S)
+    cmds = [ln.split("#", 1)[0].strip() for b in blocks for ln in b.splitlines()]
+    cmds += re.findall(r"By hand: `([^`]+)`", text)
+    found = 0
+    for c in cmds:
+        m = re.match(r"^(?:sudo )?(?:\S*/)?pi2 (router|worker|learner|local)\b(.*?)(?:&)?$", c)
+        if m:
+            argv = [m.group(1), *shlex.split(m.group(2).replace("$(hostname)", "host").replace("…", "x"))]
+            _accepts(argv)
+            found += 1
+    assert found >= 6

@@ -323,3 +323,29 @@ def test_pi2_local_secure(tmp_path):
     ref = subprocess.run([pi2, "run", *run, "--out", str(tmp_path / "ref")], capture_output=True, text=True, timeout=60)
     assert ref.returncode == 0, ref.stderr[-2000:]
     assert _costs(tmp_path / "sec" / "curve.csv") == _costs(tmp_path / "ref" / "curve.csv")
+
+
+def test_mixed_identity_connects_but_may_do_nothing(net):
+    """A learner certificate with the worker's user name matches no ACL subject: default deny."""
+    certs, _, ep = net
+    mixed = client_config("learner", certs, connect=[ep])
+    mixed["transport"]["auth"]["usrpwd"] = {"user": "pi2-worker", "password": certs.passwords["pi2-worker"]}
+    learner = _open(client_config("learner", certs, connect=[ep]))
+    w = _open(client_config("worker", certs, connect=[ep]))
+    nobody = _open(mixed)
+    at_learner, at_nobody = Inbox(), Inbox()
+    decl = [learner.declare_subscriber(keys.all_results(RUN), at_learner),
+            nobody.declare_subscriber(keys.ALL_JOBS, at_nobody)]
+    try:
+        time.sleep(0.5)
+        nobody.put(keys.result(RUN, W1), b"result-from-nobody", congestion_control=BLOCK)
+        learner.put(keys.job(RUN), b"job", congestion_control=BLOCK)
+        w.put(keys.result(RUN, W1), b"result", congestion_control=BLOCK)
+        assert at_learner.wait(1) == [(keys.result(RUN, W1), b"result")]
+        time.sleep(0.3)
+        assert at_nobody.got == [] and len(at_learner.got) == 1
+    finally:
+        for d in decl:
+            d.undeclare()
+        for s in (learner, w, nobody):
+            s.close()
