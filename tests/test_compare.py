@@ -46,6 +46,7 @@ def test_short_comparison_writes_summary_runs_and_plots(tmp_path):
     assert doc["algos"]["cma-es"]["settings"]["n_reuse"] == 5  # the registry forces 0 for cma-es itself
     table = markdown_table([doc])
     assert table.count("\n") == 1 + len(ALL) and "| viapoint-kin-2 | enac | not reached (> 40) | — |" in table
+    assert "(25) |" in table  # cost at the equal budget: PI²'s 10 + 3·5 rollouts
     from pi2_dist.plots import plot_dirs
 
     files = plot_dirs([tmp_path, tmp_path / "pi2" / "seed0"], tmp_path / "img", name="t")

@@ -275,15 +275,25 @@ def _ratio(num: dict, den: dict, cap: int) -> str:
     return f"{num['median'] / den['median']:.1f}×"
 
 
+def cost_at(curve: dict, budget: int) -> tuple[float, int]:
+    """Mean cost of the last θ evaluated after at most ``budget`` rollouts, and its rollout count."""
+    i = max(j for j, r in enumerate(curve["rollouts"]) if r <= budget)
+    v = curve["cost_mean"][i]
+    return (math.nan if v is None else v), curve["rollouts"][i]
+
+
 def markdown_table(docs: list[dict], *, reference: str = "pi2") -> str:
     """One markdown table over compare documents: per task and algorithm, the rollouts to get within
     the threshold (median over seeds; seeds that reached in brackets), first hit and stays-below,
-    their ratio to ``reference``, final cost and via-point error (mean ± std), wall time per run."""
+    their ratio to ``reference``, the mean cost at an equal budget (the smallest total rollout count of
+    the algorithms: PI² with reuse runs 5 new rollouts per update, the on-policy methods 10), final
+    cost and via-point error (mean ± std), wall time per run."""
     lines = ["| task | algorithm | rollouts to < 1 cm (first hit) | × PI² | rollouts until it stays < 1 cm | × PI² "
-             "| final cost | final via error [cm] | wall per run [s] |",
-             "|---|---|---|---|---|---|---|---|---|"]
+             "| cost at equal budget | final cost | final via error [cm] | wall per run [s] |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
     for doc in docs:
         ref = doc["algos"].get(reference)
+        budget = min(a["curve"]["rollouts"][-1] for a in doc["algos"].values())
         for algo, a in doc["algos"].items():
             cap = a["curve"]["rollouts"][-1]
             first, stay = a["rollouts_to_threshold"], a["rollouts_to_stay"]
@@ -291,6 +301,7 @@ def markdown_table(docs: list[dict], *, reference: str = "pi2") -> str:
             r2 = _ratio(stay, ref["rollouts_to_stay"], cap) if ref and algo != reference else ""
             v, c = a["final_via_error"], a["final_cost"]
             via = "—" if v["mean"] is None else f"{100 * v['mean']:.2f} ± {100 * v['std']:.2f}"
+            at, n_at = cost_at(a["curve"], budget)
             lines.append(f"| {doc['task']} | {algo} | {_reach_cell(first, cap)} | {r1} | {_reach_cell(stay, cap)} | {r2} "
-                         f"| {c['mean']:.3g} ± {c['std']:.2g} | {via} | {a['wall_s']['mean']:.1f} |")
+                         f"| {at:.3g} ({n_at}) | {c['mean']:.3g} ± {c['std']:.2g} | {via} | {a['wall_s']['mean']:.1f} |")
     return "\n".join(lines)
