@@ -7,9 +7,10 @@
 #            environment: PI2_ROUTER_PASSWORD, PI2_LEARNER_PASSWORD, PI2_WORKER_PASSWORD)
 #   OUTDIR   where router.json5 / learner.json5 / worker.json5 are written (mode 600)
 #   ROLE     router, learner, worker (default: all three)
-# The configs name the certificate files by CERTDIR's absolute path.
+# The configs name the certificate files by CERTDIR's absolute path, or by PI2_CERTS_PATH if set
+# (the path where the files will be on the target, e.g. /etc/pi2/certs inside a container).
 set -euo pipefail
-[[ $# -ge 2 ]] || { sed -n '2,11p' "$0" | sed 's/^# \{0,1\}//'; exit 2; }
+[[ $# -ge 2 ]] || { sed -n '2,13p' "$0" | sed 's/^# \{0,1\}//'; exit 2; }
 HERE="$(cd "$(dirname "$0")" && pwd)"
 CERTS="$(cd "$1" && pwd)"; OUT="$2"; shift 2
 ROLES=("$@"); [[ ${#ROLES[@]} -gt 0 ]] || ROLES=(router learner worker)
@@ -29,6 +30,6 @@ for role in "${ROLES[@]}"; do
     [[ "$role" != router || -f "$CERTS/users.txt" ]] || { echo "install-configs: $CERTS/users.txt missing" >&2; exit 2; }
     # passwords from make-certs.sh are hex; refuse anything that would break the JSON5 string or sed
     [[ "${!var}" =~ ^[A-Za-z0-9._~+-]+$ ]] || { echo "install-configs: $var has characters other than [A-Za-z0-9._~+-]" >&2; exit 2; }
-    sed -e "s|@CERTS@|$CERTS|g" -e "s|@$var@|${!var}|g" "$HERE/zenoh/$role-secure.json5" >"$OUT/$role.json5"
+    sed -e "s|@CERTS@|${PI2_CERTS_PATH:-$CERTS}|g" -e "s|@$var@|${!var}|g" "$HERE/zenoh/$role-secure.json5" >"$OUT/$role.json5"
     echo "install-configs: wrote $OUT/$role.json5"
 done

@@ -172,6 +172,27 @@ def test_compose_file():
         _accepts(svc["command"])
 
 
+def test_secured_compose_override(tmp_path):
+    base = yaml.safe_load((DEPLOY / "docker-compose.yml").read_text())["services"]
+    sec = yaml.safe_load((DEPLOY / "docker-compose.secure.yml").read_text())["services"]
+    assert set(sec) == set(base)
+    for name, svc in sec.items():
+        cmd = svc["command"]
+        _accepts(cmd)
+        assert cmd[cmd.index("--config") + 1] == f"/etc/pi2/{name}.json5"
+        assert all(e.startswith("tls/") for i, e in enumerate(cmd) if cmd[i - 1] in ("--listen", "--connect"))
+        assert "./secrets:/etc/pi2:ro" in svc["volumes"]
+    if shutil.which("openssl"):
+        subprocess.run(["bash", str(DEPLOY / "make-certs.sh"), str(tmp_path / "certs")], check=True, capture_output=True)
+        subprocess.run(["bash", str(DEPLOY / "install-configs.sh"), str(tmp_path / "certs"), str(tmp_path / "etc")],
+                       check=True, capture_output=True, env={**os.environ, "PI2_CERTS_PATH": "/etc/pi2/certs"})
+        conf = zenoh.Config.from_file(str(tmp_path / "etc" / "worker.json5"))
+        assert _zget(conf, "transport/link/tls/root_ca_certificate") == "/etc/pi2/certs/ca.pem"
+        san = subprocess.run(["openssl", "x509", "-in", str(tmp_path / "certs" / "router.pem"), "-noout", "-ext",
+                              "subjectAltName"], capture_output=True, text=True, check=True).stdout
+        assert "DNS:pi2-router" in san  # the alias the compose clients dial
+
+
 def test_kubernetes_manifests():
     docs = [d for d in yaml.safe_load_all((DEPLOY / "k8s" / "pi2.yaml").read_text()) if d]
     by = {(d["kind"], d["metadata"]["name"]): d for d in docs}
