@@ -430,3 +430,20 @@ def test_ctrl_c_on_pi2_local_then_resume_it(tmp_path):
                        text=True, timeout=90)
     assert r.returncode == 0, r.stderr
     assert_same_curve(out, KIN, 40, 6, 14, r.stderr)
+
+
+def test_a_worker_that_never_delivers_costs_one_deadline_not_one_per_update(fleet, tmp_path):
+    ep = fleet.router()
+    fleet.worker("honest", ep, "--delay", "0.05")
+    fleet.worker("sink", ep, "--delay", "100000")  # takes assignments, never answers
+    wait_for(lambda: all("up:" in fleet.log(w) for w in ("honest", "sink")), 30, "workers up")
+    out = tmp_path / "run"
+    t0 = time.monotonic()
+    fleet.learner("learner", ep, out, updates=40, rollouts=6, seed=15, extra=("--deadline", "1"))
+    assert fleet.wait("learner") == 0, fleet.log("learner")
+    took = time.monotonic() - t0
+    assert_same_curve(out, KIN, 40, 6, 15, fleet.log("learner"))
+    log = fleet.log("learner")
+    assert "backup of ticket" in log and set(rollout_workers(out)) == {"honest"}
+    assert took < 30, f"{took:.1f} s"
+    _no_double_counting(out)

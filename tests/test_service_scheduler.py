@@ -80,12 +80,50 @@ def test_deadline_reassigns_and_the_stalled_worker_is_used_last():
     assert s.accept(res(t), 2.1) is None and s.complete
 
 
-def test_a_lone_stalled_worker_is_retried_with_a_longer_deadline():
+def test_a_lone_slow_worker_is_retried_and_its_late_result_sizes_the_next_deadline():
     s = sched(caps("a"))
     (t1,) = s.assign(0.0)
-    s.expire(t1.deadline + 1)
-    (t2,) = s.assign(t1.deadline + 1)
-    assert t2.worker == "a" and (t2.deadline - t2.issued) == 2 * (t1.deadline - t1.issued)
+    s.expire(t1.deadline + 0.1)
+    (t2,) = s.assign(t1.deadline + 0.1)
+    assert t2.worker == "a"
+    assert s.accept(res(t1), 10.0) == "late"  # 10 s for 11 rollouts: much slower than the 1 s floor
+    s.expire(t2.deadline + 0.1)
+    (t3,) = s.assign(t2.deadline + 0.1)
+    assert t3.deadline - t3.issued >= 4 * 10.0 * 0.9  # slack x measured time: no livelock
+    assert s.accept(res(t3), t3.issued + 9.0) is None and s.complete
+
+
+def test_a_suspect_workers_ticket_gets_a_backup_and_the_first_result_wins():
+    s = sched(caps("a"), caps("bad"))
+    ta, tbad = s.assign(0.0)
+    assert s.accept(res(ta), 0.2) is None
+    s.expire(tbad.deadline + 0.01)  # "bad" never delivers: stalled and suspect
+    (t,) = s.assign(tbad.deadline + 0.01)
+    assert t.worker == "a" and s.accept(res(t), 1.5) is None and s.complete
+    # next update, after the cool-off "bad" is tried again; "a" idles once done and gets a backup
+    s.begin(1, tuple(range(-1, 10)))
+    now = s.workers["bad"].retry_at + 0.01
+    ta, tbad = sorted(s.assign(now), key=lambda t: t.worker != "a")
+    assert tbad.worker == "bad"
+    assert s.assign(now) == []  # "a" is still busy: no backup yet
+    assert s.accept(res(ta, update=1), now + 0.1) is None
+    (backup,) = s.assign(now + 0.1)
+    assert backup.worker == "a" and backup.indices == tbad.indices and backup.backup_of == tbad.ticket
+    assert s.assign(now + 0.1) == []  # one backup per ticket
+    assert s.accept(res(backup, update=1), now + 0.2) is None and s.complete
+    assert s.accept(res(tbad, update=1), now + 0.3) == "late"  # the losing copy
+    assert s.stats.backups == 1
+
+
+def test_expiry_of_a_backed_up_ticket_does_not_reassign_what_the_backup_covers():
+    s = sched(caps("a"), caps("bad"))
+    ta, tbad = s.assign(0.0)
+    s.workers["bad"].penalty = 1  # suspect
+    s.accept(res(ta), 0.1)
+    (backup,) = s.assign(0.1)
+    s.expire(tbad.deadline + 0.01)
+    assert s.pending == set() and s.assign(tbad.deadline + 0.01) == []
+    assert s.accept(res(backup), 2.0) is None and s.complete
 
 
 def test_foreign_stale_and_spoofed_results_are_dropped():

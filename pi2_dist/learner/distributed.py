@@ -210,6 +210,8 @@ class DistributedLearner:
                 log.warning("worker %s missed its deadline for %d rollouts of update %d; reassigning",
                             t.worker, len(t.indices), self.sched.update)
             for t in self.sched.assign(now):
+                if t.backup_of is not None:
+                    log.info("backup of ticket %d (a suspect worker's) given to %s", t.backup_of, t.worker)
                 a = codec.Assign(self.run_id, self.epoch, self.sched.update, t.worker, t.ticket, t.indices,
                                  t.deadline - now)
                 put(self.session, keys.assign(self.run_id, t.worker), codec.encode(a))
@@ -343,8 +345,10 @@ class DistributedLearner:
             final = self._batch.theta if self._batch is not None else getattr(self.opt, "theta", None)
             if final is not None:
                 np.save(cfg.out / "theta.npy", np.asarray(final, float))
-            log.info("learner %s done: %d updates in %.2f s; %d rollouts reassigned, dropped %s", self.run_id,
-                     cfg.updates, self.elapsed(), self.sched.stats.reassigned, self.rejects.snapshot() or "none")
+            st = self.sched.stats
+            log.info("learner %s done: %d updates in %.2f s; %d rollouts reassigned, %d backups, dropped %s",
+                     self.run_id, cfg.updates, self.elapsed(), st.reassigned, st.backups,
+                     self.rejects.snapshot() or "none")
             return self.opt.curve
         finally:
             self._job_bytes = None

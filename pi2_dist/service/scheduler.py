@@ -10,8 +10,11 @@ Rules (the determinism of the run never depends on them: a rollout's result is a
   with concurrency 1 gets one rollout at a time).
 - A worker whose token vanishes loses its tickets at once; a ticket past its deadline is voided and
   its worker is marked *stalled*: used only when no one else can take work, until it delivers
-  something or a cool-off (its doubled deadline) has passed, with a doubled deadline. Voided
-  rollouts go back to the pending pool. (A worker frozen for longer than the Zenoh lease loses its
+  something or a cool-off (doubling with each missed deadline) has passed. Voided rollouts go
+  back to the pending pool.
+- A worker that missed a deadline stays *suspect* until it delivers on time: once nothing is
+  pending, an idle trusted worker gets a backup copy of a suspect's ticket, and the first result
+  wins (a never-delivering peer costs at most the backup's compute time, not a deadline). (A worker frozen for longer than the Zenoh lease loses its
   token and comes back as a new member when it resumes.)
 """
 
@@ -34,6 +37,8 @@ class Ticket:
     issued: float
     deadline: float  # absolute, same clock as ``now``
     state: str = "active"  # active | done | voided
+    backup_of: int | None = None  # a copy of a suspect worker's ticket given to an idle worker
+    backed: bool = False  # a backup of this ticket was issued
 
 
 @dataclass
@@ -55,7 +60,8 @@ class WorkerState:
     caps: Capabilities
     stalled: bool = False
     retry_at: float = 0.0  # a stalled worker is tried again (as a fresh one) from this time on
-    penalty: int = 0  # consecutive missed deadlines: the next deadline is doubled this many times
+    penalty: int = 0  # consecutive missed deadlines: the cool-off doubles with each, and the worker is a
+    # *suspect* (its tickets get backups on idle workers) until it delivers on time again
     declined: bool = False  # refused this run's task
     est: float | None = None  # seconds per rollout, measured (None: not yet)
     rollouts: int = 0  # rollouts accepted from it
@@ -67,6 +73,7 @@ class Stats:
     expired: int = 0  # tickets past their deadline
     lost: int = 0  # workers whose token vanished while they held work
     late: int = 0  # results for voided tickets (dropped)
+    backups: int = 0  # tickets of suspect workers copied to idle workers
     dropped: dict[str, int] = field(default_factory=dict)
 
 
@@ -145,16 +152,26 @@ class Scheduler:
         est = w.est if w.est is not None else (self.robot_time if w.caps.kind == "robot" else self.rollout_time)
         if w.caps.kind == "robot":
             est = max(est, self.robot_time)
-        return max(self.deadline_min, self.slack * n * est) * 2.0 ** min(w.penalty, 6)
+        return max(self.deadline_min, self.slack * n * est)
+
+    def _usable(self, w: WorkerState, now: float) -> bool:
+        return not w.stalled or now >= w.retry_at
+
+    def _issue(self, w: WorkerState, take: tuple[int, ...], now: float, backup_of: int | None = None) -> Ticket:
+        t = Ticket(self.next_ticket, w.caps.worker, take, now, now + self._deadline(w, len(take)), backup_of=backup_of)
+        self.next_ticket += 1
+        self.tickets[t.ticket] = t
+        return t
 
     def assign(self, now: float) -> list[Ticket]:
-        """New tickets for the pending rollouts (possibly none)."""
-        if not self.pending:
-            return []
+        """New tickets for the pending rollouts, and backups of suspect workers' tickets for idle
+        workers (possibly none)."""
         cands = [w for w in self.workers.values() if w.caps.supports(self.task) and not w.declined]
         free = {w.caps.worker: w.caps.concurrency - self.inflight(w.caps.worker) for w in cands}
         cands = [w for w in cands if free[w.caps.worker] > 0]
-        fresh = [w for w in cands if not w.stalled or now >= w.retry_at]
+        if not self.pending:
+            return self._backups(cands, free, now)
+        fresh = [w for w in cands if self._usable(w, now)]
         cands = fresh or cands
         if not cands:
             return []
@@ -166,26 +183,44 @@ class Scheduler:
                 break
             share = min(math.ceil(len(queue) / (len(cands) - k)), free[w.caps.worker])
             take, queue = tuple(queue[:share]), queue[share:]
-            t = Ticket(self.next_ticket, w.caps.worker, take, now, now + self._deadline(w, len(take)))
-            self.next_ticket += 1
-            self.tickets[t.ticket] = t
             self.pending.difference_update(take)
-            out.append(t)
+            out.append(self._issue(w, take, now))
+        return out
+
+    def _backups(self, cands: list[WorkerState], free: dict[str, int], now: float) -> list[Ticket]:
+        """Nothing pending: copy the open tickets of suspect workers (they missed a deadline before)
+        to idle, trusted workers. The first result wins; the other ticket is voided."""
+        suspects = [t for t in self.tickets.values() if t.state == "active" and not t.backed and t.backup_of is None
+                    and self.workers.get(t.worker) is not None and self.workers[t.worker].penalty > 0]
+        idle = sorted((w for w in cands if self.inflight(w.caps.worker) == 0 and not w.stalled and w.penalty == 0),
+                      key=lambda w: w.caps.worker)
+        out = []
+        for t in sorted(suspects, key=lambda t: t.ticket):
+            w = next((w for w in idle if free[w.caps.worker] >= len(t.indices)), None)
+            if w is None:
+                break
+            idle.remove(w)
+            t.backed = True
+            self.stats.backups += 1
+            out.append(self._issue(w, t.indices, now, backup_of=t.ticket))
         return out
 
     def expire(self, now: float) -> list[Ticket]:
         """Void the tickets past their deadline; their workers become stalled."""
         late = [t for t in self.tickets.values() if t.state == "active" and now > t.deadline]
         for t in late:
-            w = self.workers.get(t.worker)
-            if w is not None:
-                w.stalled = True
-                w.penalty += 1
-                w.retry_at = now + self._deadline(w, 1)  # cool-off: the (doubled) deadline
+            self._missed(t.worker, now)
             self.stats.expired += 1
         gone = {t.ticket for t in late}
         self._void(lambda t: t.ticket in gone)
         return late
+
+    def _missed(self, worker: str, now: float) -> None:
+        w = self.workers.get(worker)
+        if w is not None:
+            w.stalled = True
+            w.penalty += 1
+            w.retry_at = now + self.deadline_min * 2.0 ** min(w.penalty - 1, 6)  # doubling cool-off
 
     def decline(self, worker: str, ticket: int) -> bool:
         t = self.tickets.get(ticket)
@@ -198,12 +233,16 @@ class Scheduler:
         return True
 
     def _void(self, pred) -> int:
+        """Void the active tickets matching ``pred``; their rollouts that no other active ticket
+        covers go back to the pending pool. Returns how many went back."""
         n = 0
         for t in self.tickets.values():
             if t.state == "active" and pred(t):
                 t.state = "voided"
-                self.pending.update(t.indices)
-                n += len(t.indices)
+        covered = {i for t in self.tickets.values() if t.state == "active" for i in t.indices}
+        back = set(self.order) - set(self.done) - covered - self.pending
+        n = len(back)
+        self.pending.update(back)
         self.stats.reassigned += n
         return n
 
@@ -211,8 +250,6 @@ class Scheduler:
     def accept(self, r: Result, now: float) -> str | None:
         """Take a (validated) result of this run; returns None, or the reason it was dropped."""
         w = self.workers.get(r.worker)
-        if w is not None:
-            w.stalled = False  # it is alive and delivering, late or not
         if r.update != self.update:
             return "stale" if r.update < self.update else "future"
         t = self.tickets.get(r.ticket)
@@ -220,6 +257,10 @@ class Scheduler:
             return "unknown_ticket"
         if t.worker != r.worker:
             return "wrong_worker"
+        if w is not None and tuple(r.indices) == t.indices:
+            w.stalled = False  # it is alive and delivering its own work, late or not
+            per = max(now - t.issued, 0.0) / len(t.indices)  # and we learn its speed
+            w.est = per if w.est is None else 0.7 * w.est + 0.3 * per
         if t.state == "done":
             return "duplicate"
         if t.state == "voided":
@@ -232,15 +273,19 @@ class Scheduler:
         if any(i in self.done for i in t.indices):  # cannot happen by construction; refuse anyway
             return "duplicate"
         t.state = "done"
+        for other in self.tickets.values():  # the losing copy of a backed-up ticket
+            if other.state == "active" and set(other.indices) & set(t.indices):
+                other.state = "voided"
+                if t.backup_of == other.ticket:  # the suspect lost again: as good as a missed deadline
+                    self._missed(other.worker, now)
         for k, i in enumerate(t.indices):
             self.done[i] = Row(r.q[k], float(r.phi[k]), r.status[k], r.reason[k],
                                {m: float(v[k]) for m, v in r.metrics.items()}, float(r.start[k]), float(r.end[k]),
                                r.worker)
         if w is not None:
-            w.penalty = 0
+            if t.backup_of is None:
+                w.penalty = 0  # on time with its own ticket: trusted again
             w.rollouts += len(t.indices)
-            per = max(now - t.issued, 0.0) / len(t.indices)
-            w.est = per if w.est is None else 0.7 * w.est + 0.3 * per
         return None
 
     def rows(self) -> list[tuple[int, Row]]:
