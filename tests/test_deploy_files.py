@@ -110,10 +110,14 @@ def test_worker_toml_uses_only_keys_the_worker_reads():
 
 def _accepts(argv: list[str]) -> None:
     """``pi2 CMD ARGS --help``: click rejects unknown options before printing the help (values and
-    positional arguments are not checked)."""
+    positional arguments are not checked). In-process (typer's runner) to keep the test fast."""
+    from typer.testing import CliRunner
+
+    from pi2_dist.cli import app
+
     assert argv[0] in ("router", "worker", "learner", "local"), argv
-    p = subprocess.run([str(PI2), *argv, "--help"], capture_output=True, text=True, timeout=60)
-    assert p.returncode == 0, (argv, p.stderr[-500:])
+    r = CliRunner().invoke(app, [*argv, "--help"])
+    assert r.exit_code == 0, (argv, r.output[-500:])
 
 
 ENV = {"PI2_ROUTER_ARGS": "--listen tls/0.0.0.0:7447 --connect tls/router-a.lab:7447",
