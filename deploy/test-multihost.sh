@@ -156,7 +156,12 @@ cut -d, -f3 "$WORK/calm/rollouts.csv" | grep -qx w2 || die "w2 ran no rollouts i
 t0=$SECONDS
 learn cut
 wait_log "$WORK/learner-cut.log" "worker w2 joined" 1 30 || die "w2 did not join the second run"
-until [[ -f "$WORK/cut/curve.csv" && $(wc -l <"$WORK/cut/curve.csv") -gt $((UPDATES / 5)) ]]; do sleep 0.1; done
+t1=$SECONDS
+until [[ -f "$WORK/cut/curve.csv" && $(wc -l <"$WORK/cut/curve.csv") -gt $((UPDATES / 5)) ]]; do
+    kill -0 "$LEARNER" 2>/dev/null || die "learner cut ended early: $(tail -5 "$WORK/learner-cut.log")"
+    (( SECONDS - t1 < 60 )) || die "learner cut made no progress in 60 s"
+    sleep 0.1
+done
 ip -n "$T-w2" link set eth0 down
 t_cut=$(date +%s.%N)
 say "cut w2's link at update $(($(wc -l <"$WORK/cut/curve.csv") - 2))"

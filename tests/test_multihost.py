@@ -34,10 +34,16 @@ def test_multihost_link_cut_and_rejoin_keep_the_curve():
     if why:
         pytest.skip(f"multi-host test skipped: {why}")
     pi2 = Path(sys.executable).with_name("pi2")
-    p = subprocess.run(["bash", str(SCRIPT)], capture_output=True, text=True, timeout=240,
-                       env={**os.environ, "PI2": str(pi2)})
+    p = subprocess.Popen(["bash", str(SCRIPT)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                         env={**os.environ, "PI2": str(pi2)})
+    try:
+        out, err = p.communicate(timeout=240)
+    except subprocess.TimeoutExpired:
+        p.terminate()  # SIGTERM: the script's trap stops its processes and deletes its namespaces
+        out, err = p.communicate(timeout=60)
+        pytest.fail(f"test-multihost.sh timed out:\n{out[-3000:]}\n{err[-2000:]}")
     if p.returncode == SKIP:
-        pytest.skip(f"multi-host test skipped: {p.stdout.strip() or p.stderr.strip()}")
-    assert p.returncode == 0, f"{p.stdout[-3000:]}\n{p.stderr[-2000:]}"
-    assert "PASS: curves identical" in p.stdout
-    assert "w2 rejoined" in p.stdout
+        pytest.skip(f"multi-host test skipped: {out.strip() or err.strip()}")
+    assert p.returncode == 0, f"{out[-3000:]}\n{err[-2000:]}"
+    assert "PASS: curves identical" in out
+    assert "w2 rejoined" in out
