@@ -1,20 +1,26 @@
 """``phantom-gains``: a 3-DOF Phantom-like arm learns its trajectory *and* its gain schedule (Figs. 3–4).
 
-Model: :mod:`tasks.phantom_model`. Policy: 6 DMP DOFs — DOFs 0–2 the joint targets ``q_des`` (rad),
-DOFs 3–5 the proportional gains in log units, ``y = log10 K_p`` (so one control-cost matrix ``R``
-fits both: a unit of θ moves either a joint target or a gain by a similar relative amount). The
-servo of joint j applies ``K_p (q_des − q) + K_d (q̇_des − q̇)`` with ``K_p = 10^clip(y, 1, 3)``
-(10…1000 Nm/rad) and ``K_d = ξ √K_p`` (``ξ`` = :data:`XI`); open loop through affine-gain actuators.
+Model: :mod:`tasks.phantom_model`. Policy: 6 DMP DOFs of 15 kernels — DOFs 0–2 the joint targets
+``q_des`` (rad), DOFs 3–5 the proportional gains in log units, ``y = log10 K_p`` (so one
+control-cost matrix ``R`` fits both: a unit of θ moves either a joint target or a gain by a similar
+relative amount). The servo of joint j applies ``K_p (q_des − q) + K_d (q̇_des − q̇)`` with
+``K_p = 10^clip(y, 1, 3)`` (10…1000 Nm/rad) and ``K_d = ξ √K_p`` (``ξ`` = :data:`XI`); open loop
+through affine-gain actuators. The gain DOFs use a stiffer transformation system
+(:class:`GainScheduleDMP`, ``α_z = 100``) so that a gain schedule can rise and fall within ~0.1 s;
+the trajectory DOFs and the canonical system (the basis PI² uses) are the pinned ones of SPEC §2.
 
 Movement: 1.0 s from ``Q_START`` to ``Q_GOAL`` (a yaw sweep); the tip must pass the via-point
 ``FK(Q_VIA)`` at ``t = 0.5 s``. Initial policy: θ = 0 for the trajectory (the DMP's smooth
-start→goal movement, which misses the via-point by ~18 cm) and constant gains ``K_p = 10^1.2 ≈ 16``.
+start→goal movement, which misses the via-point by ~20 cm) and constant gains at the floor,
+``K_p = 10`` (``y0 = goal = 1``).
 
-Why gains matter here: every rollout is executed with the same controls for three payloads at the
-tip (:data:`PAYLOADS`, 0/0.4/0.8 kg — the arm does not know what it carries) and the via-point and goal
-terms are averaged over them. In a deterministic simulation one payload could be compensated
-exactly by reshaping ``q_des``; with several, only stiffness reduces the spread, so PI² has to
-trade compliance against accuracy where accuracy is asked for — the situation of Buchli et al. 2011.
+Why gains matter here: every rollout is executed with the same controls under three values of the
+joints' viscous friction (:data:`CONDITIONS`: 0.01/0.2/0.4 Nm s/rad — a cable drive's friction is
+not well known), and the via-point and goal terms are averaged over them. In a deterministic
+simulation one friction value could be compensated exactly by reshaping ``q_des``; with several,
+only stiffness reduces the spread, so PI² has to trade compliance against accuracy where accuracy
+is asked for (friction acts only while moving, so holding the goal needs little stiffness) — the
+situation of Buchli et al. 2011.
 
 Costs (:class:`GainScheduleCost`, from recorded signals)::
 
@@ -41,23 +47,45 @@ from . import phantom_model as pm
 
 DURATION, DT = 1.0, 0.01
 SUBSTEPS = int(round(DT / pm.TIMESTEP))
-N_BASIS = 10
+N_BASIS = 15
 Q_START = np.array([-0.6, 0.4, -1.0])
 Q_GOAL = np.array([0.6, 0.4, -1.0])
 Q_VIA = np.array([0.0, 0.8, -1.2])
 VIA_TIME = 0.5
 WINDOW = 0.1
-LOG_K0 = 1.2
+LOG_K0 = 1.0
 LOG_KMIN, LOG_KMAX = 1.0, 3.0
 XI = 0.4  # K_d = XI·sqrt(K_p), in sqrt(kg m²)
+GAIN_ALPHA_Z = 100.0
 
-PAYLOADS = (0.0, 0.4, 0.8)  # kg at the tip; every rollout runs once per payload (costs averaged)
+#: (payload kg, viscous joint friction Nm s/rad): every rollout runs once per condition (costs averaged)
+CONDITIONS = ((0.0, 0.01), (0.0, 0.2), (0.0, 0.4))
 
-W_GAIN = 30.0
+W_GAIN = 10.0
 W_VIA = 1e7
-W_GOAL = 1e4
+W_GOAL = 3e3
 W_GOAL_VEL = 10.0
 CONTROL_WEIGHT = 1e-7
+
+
+class GainScheduleDMP(DMP):
+    """The task's 6-DOF DMP: the pinned DMP (SPEC §2) for the trajectory DOFs; the gain DOFs use a
+    stiffer transformation system (``α_z`` = :data:`GAIN_ALPHA_Z`, ``β_z = α_z/4``) so a gain
+    schedule can rise and fall within ~0.1 s instead of ~0.4 s. Their forcing is scaled by
+    ``α_z β_z / (α_z⁰ β_z⁰)`` so a unit of θ moves the output by the same amount at steady state
+    in every DOF. The canonical system, and so the basis ``g`` PI² uses, is the shared one."""
+
+    def __init__(self, y0, goal, *, n_gain: int, **kw) -> None:
+        super().__init__(y0, goal, **kw)
+        D = self.n_dof
+        az = np.full(D, self.alpha_z)
+        az[D - n_gain:] = GAIN_ALPHA_Z
+        bz = az / 4.0
+        self._scale = (az * bz) / (self.alpha_z * self.beta_z)
+        self.alpha_z, self.beta_z = az, bz  # (D,): broadcast over (K,D) in integrate()
+
+    def forcing(self, params: np.ndarray) -> np.ndarray:
+        return super().forcing(params) * self._scale
 
 
 def forward_kinematics(q: np.ndarray) -> np.ndarray:
@@ -79,7 +107,7 @@ def gains(y_log: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 class GainScheduleCost:
-    """Cost terms from the signals ``tip (K,N,P,3)`` (P payloads), ``kp (K,N,3)``, ``qvel (K,N,P,3)``."""
+    """Cost terms from the signals ``tip (K,N,P,3)`` (P conditions), ``kp (K,N,3)``, ``qvel (K,N,P,3)``."""
 
     def __init__(self, dt: float = DT) -> None:
         self.dt = float(dt)
@@ -96,7 +124,7 @@ class GainScheduleCost:
         return q, phi
 
     def via_sq_error(self, s: Signals) -> np.ndarray:
-        """Squared via-point error ``(K,)``, averaged over the payloads."""
+        """Squared via-point error ``(K,)``, averaged over the conditions."""
         return np.sum((s["tip"][:, self.via_step] - VIA_POINT) ** 2, axis=-1).mean(axis=-1)
 
     def metrics(self, s: Signals) -> dict[str, np.ndarray]:
@@ -119,25 +147,25 @@ class PhantomGains(Task):
         self.layout = Layout(n_dof=6, n_basis=N_BASIS, duration=DURATION, dt=DT)
         y0 = np.concatenate([Q_START, np.full(3, LOG_K0)])
         goal = np.concatenate([Q_GOAL, np.full(3, LOG_K0)])
-        self._dmp = DMP(y0, goal, n_basis=N_BASIS, duration=DURATION, dt=DT)
+        self._dmp = GainScheduleDMP(y0, goal, n_gain=3, n_basis=N_BASIS, duration=DURATION, dt=DT)
         self._cost = GainScheduleCost()
         self._sigma = np.array([sigma_traj] * 3 + [sigma_gain] * 3, dtype=float)
         self._sim = None
 
-    def xml(self, payload: float = PAYLOADS[0]) -> str:
-        return pm.model_xml(via_point=tuple(VIA_POINT), payload=payload)
+    def xml(self, condition: tuple[float, float] = CONDITIONS[0]) -> str:
+        return pm.model_xml(via_point=tuple(VIA_POINT), payload=condition[0], friction=condition[1])
 
-    def model(self, payload: float = PAYLOADS[0]):
+    def model(self, condition: tuple[float, float] = CONDITIONS[0]):
         import mujoco
 
-        return mujoco.MjModel.from_xml_string(self.xml(payload))
+        return mujoco.MjModel.from_xml_string(self.xml(condition))
 
     def simulators(self) -> list:
-        """One :class:`~pi2_dist.worker.mjsim.Simulator` per payload."""
+        """One :class:`~pi2_dist.worker.mjsim.Simulator` per condition."""
         if self._sim is None:
             from pi2_dist.worker.mjsim import Simulator
 
-            self._sim = [Simulator(self.model(p)) for p in PAYLOADS]
+            self._sim = [Simulator(self.model(c)) for c in CONDITIONS]
         return self._sim
 
     def initial_qpos(self) -> np.ndarray:
@@ -179,7 +207,7 @@ class PhantomGains(Task):
 
     def render_spec(self, theta: np.ndarray):
         """``(model, state0, ctrl (S,nu), camera)`` of the noiseless rollout of ``theta (D,B)``
-        with the heaviest payload."""
+        under the largest friction."""
         sim = self.simulators()[-1]
         traj = self._dmp.run(np.asarray(theta, float)[None])
         return sim.model, sim.initial_state(qpos=self.initial_qpos()), self.controls(traj)[0], "side"

@@ -2,7 +2,7 @@
 
 Kinematics of the SensAble Phantom Premium 1.5 (paper Fig. 3): a base yaw joint (about z), a shoulder
 pitch and an elbow pitch (both about y), two 0.21 m links. Masses: upper link 0.35 kg, forearm
-0.25 kg, the stylus at the tip 0.05 kg; gravity on. Joint damping 0.01, armature 0.005.
+0.25 kg, the stylus at the tip 0.05 kg; gravity on. Joint damping (viscous friction) 0.01 by default, armature 0.005.
 
 A PD law with a *time-varying* gain stays open loop (known before the rollout, so it runs in
 ``mujoco.rollout``) with three actuators per joint (SPEC §4)::
@@ -23,9 +23,10 @@ L1, L2 = 0.21, 0.21
 TIMESTEP = 0.002
 
 
-def model_xml(via_point=(0.0, 0.0, 0.0), payload: float = 0.0) -> str:
+def model_xml(via_point=(0.0, 0.0, 0.0), payload: float = 0.0, friction: float = 0.01) -> str:
     """The MJCF text; ``via_point (3,)`` only places a marker for rendering; ``payload`` (kg) is a
-    load carried at the tip (a point mass in the stylus body)."""
+    load carried at the tip (a point mass in the stylus body); ``friction`` the viscous joint
+    friction (Nm s/rad) of every joint."""
     acts = []
     for j in JOINTS:
         acts.append(f'    <general name="{j}_ff" joint="{j}" gainprm="1" biasprm="0 0 0"/>')
@@ -36,7 +37,7 @@ def model_xml(via_point=(0.0, 0.0, 0.0), payload: float = 0.0) -> str:
   <compiler angle="radian" autolimits="true"/>
   <option timestep="{TIMESTEP}" integrator="implicitfast"/>
   <default>
-    <joint damping="0.01" armature="0.005"/>
+    <joint damping="{friction}" armature="0.005"/>
     <geom contype="0" conaffinity="0"/>
   </default>
   <visual><global offwidth="640" offheight="480"/></visual>

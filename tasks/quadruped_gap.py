@@ -129,7 +129,7 @@ class QuadrupedGap(Task):
     tags = ("robot", "paper", "mujoco", "quadruped")
     open_loop = True
 
-    def __init__(self, *, gap: float = GAP, sigma: float = 60.0) -> None:
+    def __init__(self, *, gap: float = GAP, sigma: float = 90.0) -> None:
         self.gap = float(gap)
         self.layout = Layout(n_dof=12, n_basis=N_BASIS, duration=DURATION, dt=DT)
         self._dmp = DMP(STAND, STAND, n_basis=N_BASIS, duration=DURATION, dt=DT)

@@ -172,3 +172,41 @@ def plot_seeds(run_dirs: list[Path], out: Path, *, metric: str, metric_label: st
     fig.savefig(out, dpi=100)
     plt.close(fig)
     return out
+
+
+# --- the committed figures ------------------------------------------------------------------------
+def docs_figures(runs: Path, out_dir: Path) -> list[Path]:
+    """Figures of ``runs/<task>/seed*`` (from ``pi2 run ... --out runs/<task>/seed<k>``) into ``out_dir``.
+
+    ``python -m tasks.robot_plots RUNS OUT``.
+    """
+    from pi2_dist.core import registry
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    written = []
+    q_dirs = sorted((runs / "quadruped-gap").glob("seed*"))
+    if q_dirs:
+        task = registry.make("quadruped-gap")
+        written.append(plot_seeds(q_dirs, out_dir / "quadruped-gap-curve.png", metric="jump_distance",
+                                  metric_label="jump distance (cm)", metric_scale=100.0,
+                                  title="quadruped-gap (Fig. 2b)"))
+        written.append(plot_quadruped_paths(task, {"initial (hand-made)": task.initial_theta(),
+                                                   f"learned ({q_dirs[0].name})": np.load(q_dirs[0] / "theta.npy")},
+                                            out_dir / "quadruped-gap-path.png"))
+    p_dirs = sorted((runs / "phantom-gains").glob("seed*"))
+    if p_dirs:
+        task = registry.make("phantom-gains")
+        written.append(plot_seeds(p_dirs, out_dir / "phantom-gains-curve.png", metric="gain_ratio",
+                                  metric_label="gain ratio near / away from via-point", log_cost=True,
+                                  title="phantom-gains"))
+        thetas = [np.load(d / "theta.npy") for d in p_dirs]
+        written.append(plot_phantom_schedules(task, task.initial_theta(), thetas[0],
+                                              out_dir / "phantom-gains-schedules.png", extra=thetas[1:]))
+    return written
+
+
+if __name__ == "__main__":  # pragma: no cover
+    import sys
+
+    for p in docs_figures(Path(sys.argv[1]), Path(sys.argv[2])):
+        print(p)

@@ -151,3 +151,21 @@ def test_render_writes_a_small_gif(tmp_path):
     r = subprocess.run(pi2 + ["render", str(run), "--out", str(out), "--update", "7"], cwd=ROOT,
                        capture_output=True, text=True, timeout=120)
     assert r.returncode == 2 and "no θ of update 7" in r.stderr
+
+
+@pytest.mark.parametrize("name", ROBOT_TASKS)
+def test_plot_run_draws_the_task_figures(name, tmp_path):
+    pytest.importorskip("matplotlib")
+    from pi2_dist.core.optimizer import PI2
+    from pi2_dist.learner.inprocess import run_inprocess
+    from pi2_dist.learner.rundir import write_curve
+
+    t = registry.make(name)
+    opt = PI2.for_task(t, n_updates=2, n_rollouts=4, n_reuse=2, seed=0)
+    run_inprocess(t, opt)
+    run = tmp_path / "run"
+    run.mkdir()
+    write_curve(run / "curve.csv", opt.curve)
+    np.save(run / "theta.npy", opt.theta)
+    files = t.plot_run(run, tmp_path / "fig")
+    assert len(files) == 2 and all(p.is_file() and p.stat().st_size > 5000 for p in files)
