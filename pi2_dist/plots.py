@@ -89,7 +89,7 @@ def plot_curves(dirs: list[Path], out: Path, *, threshold: float = 0.01) -> Path
     axes[0, 0].legend(fontsize=8, loc="upper right")
     fig.tight_layout()
     out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=90)
+    fig.savefig(out, dpi=80)
     plt.close(fig)
     return out
 
@@ -155,7 +155,7 @@ def plot_paths(dirs: list[Path], out: Path, *, seed: int | None = None) -> Path 
         return None
     axes[0, 0].legend(fontsize=7, loc="lower left")
     fig.tight_layout()
-    fig.savefig(out, dpi=90)
+    fig.savefig(out, dpi=80)
     plt.close(fig)
     return out
 

@@ -109,8 +109,9 @@ def summary_table(doc: dict) -> str:
         v = a["final_via_error"]
         via = "—" if v["mean"] is None else f"{100 * v['mean']:.2f}±{100 * v['std']:.2f}"
         fc = a["final_cost"]
+        cost = "—" if fc["mean"] is None else f"{fc['mean']:.4g}±{fc['std']:.3g}"
         lines.append(f"{algo:<10} {cell(a['rollouts_to_threshold']):>14} {cell(a['rollouts_to_stay']):>14} "
-                     f"{fc['mean']:>10.4g}±{fc['std']:<9.3g} {via:>14} {a['wall_s']['mean']:>9.2f}")
+                     f"{cost:>20} {via:>14} {a['wall_s']['mean']:>9.2f}")
     return "\n".join(lines)
 
 

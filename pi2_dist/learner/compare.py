@@ -221,8 +221,8 @@ def summarize(runs: list[dict], settings: dict) -> dict:
                   "via_error_std": _lst(np.nanstd(via, 0)) if np.isfinite(via).any() else None},
         "rollouts_to_threshold": reach_stats([r["rollouts_to_threshold"] for r in runs]),
         "rollouts_to_stay": reach_stats([r["rollouts_to_stay"] for r in runs]),
-        "final_cost": {"mean": float(final_cost.mean()), "std": float(final_cost.std()),
-                       "per_seed": _lst(final_cost)},
+        "final_cost": {"mean": _nanstat(np.nanmean, final_cost), "std": _nanstat(np.nanstd, final_cost),
+                       "per_seed": _lst(final_cost), "non_finite": int(np.sum(~np.isfinite(final_cost)))},
         "final_via_error": {"mean": float(np.nanmean(final_via)) if np.isfinite(final_via).any() else None,
                             "std": float(np.nanstd(final_via)) if np.isfinite(final_via).any() else None,
                             "per_seed": _lst(final_via)},
@@ -238,6 +238,12 @@ def reach_stats(reach: list[int | None]) -> dict:
     med = float(np.median([math.inf if x is None else x for x in reach]))
     return {"per_seed": reach, "reached": len(hits), "of": len(reach), "median": None if math.isinf(med) else med,
             "mean_of_reached": float(np.mean(hits)) if hits else None}
+
+
+def _nanstat(f, a: np.ndarray) -> float | None:
+    """``f`` over the finite entries (a diverged final rollout has cost NaN); None if there are none."""
+    a = a[np.isfinite(a)]
+    return float(f(a)) if len(a) else None
 
 
 def _lst(a) -> list:
@@ -301,7 +307,10 @@ def markdown_table(docs: list[dict], *, reference: str = "pi2") -> str:
             r2 = _ratio(stay, ref["rollouts_to_stay"], cap) if ref and algo != reference else ""
             v, c = a["final_via_error"], a["final_cost"]
             via = "—" if v["mean"] is None else f"{100 * v['mean']:.2f} ± {100 * v['std']:.2f}"
+            cost = "—" if c["mean"] is None else f"{c['mean']:.3g} ± {c['std']:.2g}"
+            if c.get("non_finite"):
+                cost += f" ({c['non_finite']} diverged)"
             at, n_at = cost_at(a["curve"], budget)
             lines.append(f"| {doc['task']} | {algo} | {_reach_cell(first, cap)} | {r1} | {_reach_cell(stay, cap)} | {r2} "
-                         f"| {at:.3g} ({n_at}) | {c['mean']:.3g} ± {c['std']:.2g} | {via} | {a['wall_s']['mean']:.1f} |")
+                         f"| {at:.3g} ({n_at}) | {cost} | {via} | {a['wall_s']['mean']:.1f} |")
     return "\n".join(lines)
