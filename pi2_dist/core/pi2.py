@@ -5,16 +5,23 @@ The policy command of DOF ``d`` at step ``t`` is ``g_tᵀ(θ_d + ε_{t,d})``.
 
 A plain loop transcription of the same table lives in :mod:`pi2_dist.core.pi2_loop`; the tests
 demand agreement to ~1e-12 between the two.
+
+Fast path: ``M_t`` has rank one, so ``M_t ε_{t,k,d} = a_{k,t,d} · R⁻¹g_t`` with the scalar
+``a = g_tᵀε / (g_tᵀR⁻¹g_t)``. :func:`update` works on ``a (K,N,D)`` only — one pass over ε, no
+``(K,N,D,B)`` temporaries — and expands the control cost
+``½(θ_d + a r_t)ᵀR(θ_d + a r_t) = ½θ_dᵀRθ_d + a θ_dᵀR r_t + ½a² r_tᵀR r_t``. :func:`update_reference`
+is the direct vectorized form (projected noise materialized); the tests check the two agree to 1e-12.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["projections", "project_noise", "control_costs", "cost_to_go", "probabilities", "update"]
+__all__ = ["projections", "project_noise", "control_costs", "cost_to_go", "probabilities", "update",
+           "update_reference", "total_costs", "project_noise_reference", "control_costs_reference"]
 
 
-def _check(theta, eps, q, phi, g, w, R):
+def _check(theta, eps, q, phi, g, w, R, *, eps_finite: bool = True):
     theta = np.asarray(theta, dtype=float)
     eps = np.asarray(eps, dtype=float)
     q = np.asarray(q, dtype=float)
@@ -39,6 +46,8 @@ def _check(theta, eps, q, phi, g, w, R):
     if R.shape != (B, B):
         raise ValueError(f"R must be (B,B)=({B},{B}), got shape {R.shape}")
     for name, a in (("theta", theta), ("eps", eps), ("q", q), ("phi", phi), ("g", g), ("w", w), ("R", R)):
+        if name == "eps" and not eps_finite:
+            continue  # checked by the caller on g_tᵀε (non-finite ε always gives a non-finite g_tᵀε)
         if not np.all(np.isfinite(a)):
             raise ValueError(f"{name} has non-finite entries")
     if K < 1:
@@ -53,6 +62,14 @@ def projections(g: np.ndarray, R: np.ndarray) -> np.ndarray:
     return Rinv_g[:, :, None] * g[:, None, :] / denom[:, None, None]
 
 
+def project_noise_reference(eps: np.ndarray, g: np.ndarray, R: np.ndarray) -> np.ndarray:
+    """:func:`project_noise` as first written (reference of the fast path)."""
+    Rinv_g = np.linalg.solve(R, g.T).T
+    denom = np.sum(g * Rinv_g, axis=1)
+    s = np.sum(eps * g[None, :, None, :], axis=-1)
+    return (s / denom[None, :, None])[..., None] * Rinv_g[None, :, None, :]
+
+
 def project_noise(eps: np.ndarray, g: np.ndarray, R: np.ndarray) -> np.ndarray:
     """``M_t ε_{t,k,d}`` for all k, t, d without forming M: ``R⁻¹g_t (g_tᵀε)/(g_tᵀR⁻¹g_t)``.
 
@@ -60,12 +77,27 @@ def project_noise(eps: np.ndarray, g: np.ndarray, R: np.ndarray) -> np.ndarray:
     """
     Rinv_g = np.linalg.solve(R, g.T).T  # (N,B)
     denom = np.sum(g * Rinv_g, axis=1)  # (N,)
-    s = np.sum(eps * g[None, :, None, :], axis=-1)  # (K,N,D): g_tᵀ ε
+    s = _g_dot(eps, g)  # (K,N,D): g_tᵀ ε
     return (s / denom[None, :, None])[..., None] * Rinv_g[None, :, None, :]
+
+
+def _g_dot(eps: np.ndarray, g: np.ndarray) -> np.ndarray:
+    """``g_tᵀ ε_{k,t,d}`` → ``(K,N,D)`` for ``eps (K,N,D,B)``, ``g (N,B)``: one pass over ε (batched matmul
+    instead of the ``(K,N,D,B)`` product ``eps * g``)."""
+    return np.matmul(eps, g[None, :, :, None])[..., 0]
 
 
 def control_costs(theta: np.ndarray, Meps: np.ndarray, R: np.ndarray) -> np.ndarray:
     """Per-step control cost ``½ Σ_d (θ_d + M_t ε_{t,k,d})ᵀ R (θ_d + M_t ε_{t,k,d})`` → ``(K,N)``."""
+    u = theta[None, None] + Meps  # (K,N,D,B)
+    d = np.diagonal(R)
+    if np.array_equal(R, np.diag(d)):  # diagonal R (the usual c·I): one pass, no (K,N,D,B) temporaries
+        return 0.5 * np.einsum("kndb,b,kndb->kn", u, d, u)
+    return 0.5 * np.sum((u @ R) * u, axis=(-1, -2))
+
+
+def control_costs_reference(theta: np.ndarray, Meps: np.ndarray, R: np.ndarray) -> np.ndarray:
+    """:func:`control_costs` as first written (reference of the fast path)."""
     u = theta[None, None] + Meps  # (K,N,D,B)
     return 0.5 * np.sum((u @ R) * u, axis=(-1, -2))
 
@@ -117,11 +149,78 @@ def update(
 
     Returns:
         ``(D,B)`` the update δθ; apply it as ``θ ← θ + δθ`` (step 5).
+
+    Computed on the rank-one form of ``M_t`` (module docstring); :func:`update_reference` is the
+    direct form.
+    """
+    theta, eps, q, phi, g, w, R = _check(theta, eps, q, phi, g, w, R, eps_finite=False)
+    N = eps.shape[1]
+    a, r = _projection_scalars(eps, g, R)  # 2.1: M_t ε = a r_t, a (K,N,D), r (N,B)
+    S = cost_to_go(q, phi, _control_costs_rank1(theta, a, r, R))  # 2.2, (K,N)
+    P = probabilities(S, h)  # 2.3, (K,N)
+    A = np.einsum("kn,knd->nd", P, a)  # 3.1: δθ_{t,d} = A_{t,d} r_t, (N,D)
+    weights = (N - np.arange(N))[:, None] * w  # 4: (N-i) w_{t_i}^m, (N,B)
+    return (A.T @ (weights * r)) / np.sum(weights, axis=0)[None, :]
+
+
+def _projection_scalars(eps: np.ndarray, g: np.ndarray, R: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``a (K,N,D)`` and ``r = R⁻¹g (N,B)`` with ``M_t ε_{k,t,d} = a_{k,t,d} r_t``; refuses non-finite ε."""
+    r = np.linalg.solve(R, g.T).T  # (N,B)
+    denom = np.sum(g * r, axis=1)  # (N,)
+    with np.errstate(invalid="ignore", over="ignore"):  # non-finite ε is refused just below
+        s = _g_dot(eps, g)  # (K,N,D)
+    if not np.all(np.isfinite(s)):
+        raise ValueError("eps has non-finite entries")
+    return s / denom[None, :, None], r
+
+
+def _control_costs_rank1(theta: np.ndarray, a: np.ndarray, r: np.ndarray, R: np.ndarray) -> np.ndarray:
+    """:func:`control_costs` for ``M_t ε = a r_t``: ``½Σ_d θ_dᵀRθ_d + Σ_d a θ_dᵀR r_t + ½ r_tᵀR r_t Σ_d a²`` → ``(K,N)``."""
+    Rr = r @ R.T  # (N,B): (R r_t)ᵀ
+    c0 = 0.5 * np.sum((theta @ R) * theta)
+    cross = np.einsum("knd,dn->kn", a, theta @ Rr.T)  # a θ_dᵀ R r_t
+    rRr = np.sum(Rr * r, axis=1)  # (N,)
+    return c0 + cross + 0.5 * rRr[None, :] * np.einsum("knd,knd->kn", a, a)
+
+
+def total_costs(theta, eps, q, phi, g, R) -> np.ndarray:
+    """Total cost ``φ_k + Σ_t q_{t,k} + Σ_t ½Σ_d (θ_d + M_t ε)ᵀR(θ_d + M_t ε)`` per rollout → ``(K,)``,
+    on the rank-one form (the reuse ranking without materializing ``M_t ε``)."""
+    theta, eps, q, phi, g = (np.asarray(x, float) for x in (theta, eps, q, phi, g))
+    a, r = _projection_scalars(eps, g, np.asarray(R, float))
+    return phi + q.sum(axis=1) + _control_costs_rank1(theta, a, r, np.asarray(R, float)).sum(axis=1)
+
+
+def update_reference(
+    theta: np.ndarray,
+    eps: np.ndarray,
+    q: np.ndarray,
+    phi: np.ndarray,
+    g: np.ndarray,
+    w: np.ndarray,
+    R: np.ndarray,
+    h: float = 10.0,
+) -> np.ndarray:
+    """One PI² parameter update δθ (Table I, steps 2–4), with ``M_t ε`` materialized: the reference of
+    :func:`update` (same arguments and result up to rounding).
+
+    Args:
+        theta: ``(D,B)`` current parameters.
+        eps: ``(K,N,D,B)`` exploration noise of each rollout and time step.
+        q: ``(K,N)`` state cost per rollout and step (as reported by workers).
+        phi: ``(K,)`` terminal cost per rollout.
+        g: ``(N,B)`` basis vectors ``g_t``.
+        w: ``(N,B)`` kernel activations ``w_t^m`` for step 4's time averaging.
+        R: ``(B,B)`` control-cost matrix (positive definite).
+        h: temperature of the softmax (Table I's 1/λ after min–max normalization).
+
+    Returns:
+        ``(D,B)`` the update δθ; apply it as ``θ ← θ + δθ`` (step 5).
     """
     theta, eps, q, phi, g, w, R = _check(theta, eps, q, phi, g, w, R)
     N = eps.shape[1]
-    Meps = project_noise(eps, g, R)  # 2.1: M_t ε, (K,N,D,B)
-    S = cost_to_go(q, phi, control_costs(theta, Meps, R))  # 2.2, (K,N)
+    Meps = project_noise_reference(eps, g, R)  # 2.1: M_t ε, (K,N,D,B)
+    S = cost_to_go(q, phi, control_costs_reference(theta, Meps, R))  # 2.2, (K,N)
     P = probabilities(S, h)  # 2.3, (K,N)
     dtheta_t = np.sum(P[:, :, None, None] * Meps, axis=0)  # 3.1, (N,D,B)
     weights = (N - np.arange(N))[:, None] * w  # 4: (N-i) w_{t_i}^m, (N,B)

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from pi2_dist.core.noise import EVAL_INDEX, rollout_noise
+from pi2_dist.core.noise import EVAL_INDEX, batch_noise, rollout_noise
 from pi2_dist.core.task import RolloutBatch, Task
 
 
@@ -19,6 +19,22 @@ def rollout_params(task: Task, *, run_seed: int, update: int, theta, sigma, nois
     ``explicit (n,D,B)``: parameters of rollout index ``i >= 0`` are ``explicit[i]`` (held over the
     rollout) instead of θ + ε(seed); the evaluation index is always θ.
     """
+    dmp = task.dmp()
+    theta = np.asarray(theta, float)
+    N, B = dmp.n_steps, dmp.n_basis
+    active = dmp.most_active if noise_mode == "basis" else None
+    if explicit is None:  # fast path: the noise of all rollouts in one array, θ added in place
+        out = batch_noise(run_seed, update, [int(i) for i in indices], sigma=sigma, n_steps=N, n_basis=B,
+                          mode=noise_mode, active=active, cov_factor=cov_factor)
+        out += theta[None, None]
+        return out
+    return rollout_params_reference(task, run_seed=run_seed, update=update, theta=theta, sigma=sigma,
+                                    noise_mode=noise_mode, indices=indices, cov_factor=cov_factor, explicit=explicit)
+
+
+def rollout_params_reference(task: Task, *, run_seed: int, update: int, theta, sigma, noise_mode: str, indices,
+                             cov_factor=None, explicit=None) -> np.ndarray:
+    """:func:`rollout_params` one rollout at a time (the reference of its fast path; equal bit for bit)."""
     dmp = task.dmp()
     theta = np.asarray(theta, float)
     N, B = dmp.n_steps, dmp.n_basis

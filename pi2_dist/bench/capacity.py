@@ -1,0 +1,154 @@
+"""The learner's capacity: the real learner (:class:`~pi2_dist.learner.distributed.DistributedLearner`)
+against many fake workers (:mod:`.fake`) that answer every rollout after a fixed duration.
+
+For W fake workers the run has K = W rollouts per update (no reuse), so every worker holds one ticket
+and sends one result per update (the eval rollout makes one ticket of two). Measured per update:
+
+- ``update_ms``: job broadcast → last result → new θ, against the ideal ``rollout_s`` (the fake
+  duration) — the difference is what messaging and the learner add;
+- the learner's CPU per result message: decode + validation on the Zenoh callback thread, scheduler
+  bookkeeping on the learner thread, the assignment put; and the ``tell`` (noise + PI² update);
+- ``absorb_per_s``: result messages per second of the learner's CPU spent on them (its capacity if
+  it had a core of its own) and the wall-clock rate at which the burst of W results was absorbed
+  (first arrival → last one handled), which on this 2-core machine shares the cores with the router
+  and the fake workers.
+"""
+
+from __future__ import annotations
+
+import logging
+import multiprocessing as mp
+import statistics
+import tempfile
+import time
+from pathlib import Path
+
+from pi2_dist.learner import distributed as dist
+from pi2_dist.service import local as local_mode
+
+from . import fake
+from .common import BenchConfig, TimedTell
+
+log = logging.getLogger("pi2.bench")
+
+
+class _Probe:
+    """Times the learner's result path from outside (instance attributes shadow its methods)."""
+
+    def __init__(self, learner) -> None:
+        self.decode_cpu: list[float] = []
+        self.accept_cpu: list[float] = []
+        self.assign_cpu: list[float] = []
+        self.arrive: dict[int, list[float]] = {}
+        self.handled: dict[int, list[float]] = {}
+        on_result, handle = learner._on_result, learner._handle
+
+        def timed_on_result(sample):
+            t = time.perf_counter()
+            c = time.thread_time()
+            on_result(sample)
+            self.decode_cpu.append(time.thread_time() - c)
+            self.arrive.setdefault(-1, []).append(t)
+
+        def timed_handle(kind, obj, now):
+            if kind != "result":
+                return handle(kind, obj, now)
+            c = time.thread_time()
+            out = handle(kind, obj, now)
+            self.accept_cpu.append(time.thread_time() - c)
+            self.handled.setdefault(obj.update, []).append(time.perf_counter())
+            self.arrive.setdefault(obj.update, [])
+            return out
+
+        learner._on_result = timed_on_result
+        learner._handle = timed_handle
+        self._put = dist.put
+
+        def timed_put(session, key, payload):
+            c = time.thread_time()
+            self._put(session, key, payload)
+            if "/assign/" in key:
+                self.assign_cpu.append(time.thread_time() - c)
+
+        dist.put = timed_put
+
+    def restore(self) -> None:
+        dist.put = self._put
+
+
+def _med(xs) -> float:
+    return statistics.median(xs) if xs else float("nan")
+
+
+def run_capacity(cfg: BenchConfig, n_workers: int, *, updates: int | None = None, per_worker: int = 1) -> dict:
+    """One point of the capacity curve: ``n_workers`` fake workers in ``cfg.fake_processes`` processes
+    (at most ``cfg.fake_sessions`` Zenoh sessions in all), ``per_worker`` rollouts per worker and update."""
+    from pi2_dist.core import registry
+
+    U = updates or cfg.fake_updates
+    task = registry.make(cfg.tiny_task)
+    ctx = mp.get_context("spawn")
+    run_id = f"bench-cap-{n_workers}-{time.time_ns() % 10**8}"
+    procs = []
+    with tempfile.TemporaryDirectory(prefix="pi2-bench-cap-") as tmp:
+        log_dir = Path(tmp) / "logs"
+        log_dir.mkdir()
+        try:
+            rproc, ep = local_mode.start_router(ctx, log_dir)
+            procs.append(rproc)
+            P = max(1, min(cfg.fake_processes, n_workers))
+            ids = [f"fake-{i}" for i in range(n_workers)]
+            for p in range(P):
+                share = ids[p::P]
+                pr = ctx.Process(target=fake.process_main, name=f"pi2-fake-{p}", daemon=True,
+                                 args=(ep, run_id, cfg.tiny_task, share, cfg.fake_rollout_s, task.layout.n_steps,
+                                       str(log_dir / f"fake-{p}.log"), max(1, cfg.fake_sessions // P)))
+                pr.start()
+                procs.append(pr)
+            lcfg = dist.LearnerConfig(task=cfg.tiny_task, updates=U + 1, rollouts=n_workers * per_worker, seed=cfg.seed,
+                                      out=Path(tmp) / "run", reuse=0, connect=[ep], progress=False, run_id=run_id,
+                                      deadline=60.0)
+            learner = dist.prepare(lcfg)
+            timed = TimedTell(learner.opt)
+            probe = _Probe(learner)
+            pi2_log = logging.getLogger("pi2")
+            level = pi2_log.level
+            pi2_log.setLevel(logging.WARNING)
+            t0 = time.perf_counter()
+            try:
+                learner.run(wait_workers=n_workers, wait_timeout=240.0)
+            finally:
+                probe.restore()
+                pi2_log.setLevel(level)
+            joined = len(learner.sched.workers)
+            wall = time.perf_counter() - t0
+        finally:
+            local_mode.stop_processes(procs[1:])
+            local_mode.stop_processes(procs[:1])
+    measured = [u for u in sorted(learner.extra) if u >= 1]  # update 0 warms up
+    upd = [learner.extra[u]["update_s"] for u in measured]
+    spans = []
+    for u in measured:
+        h = probe.handled.get(u, [])
+        if len(h) > 1:
+            spans.append((len(h), max(h) - min(h)))
+    n_msgs = sum(n for n, _ in spans)
+    wall_rate = per_worker * n_msgs / sum(s for _, s in spans) if spans and sum(s for _, s in spans) > 0 else float("nan")
+    per_msg = _med(probe.decode_cpu) + _med(probe.accept_cpu) + _med(probe.assign_cpu)
+    tell = _med(timed.times[1:])
+    K = n_workers * per_worker
+    sessions = min(n_workers, P * max(1, cfg.fake_sessions // P))
+    return {
+        "workers": n_workers, "sessions": sessions, "joined": joined, "rollouts_per_update": K + 1,
+        "rollouts_per_result": per_worker, "fake_rollout_ms": 1e3 * cfg.fake_rollout_s,
+        "update_ms": round(1e3 * _med(upd), 3), "update_ms_p90": round(1e3 * sorted(upd)[int(0.9 * len(upd))], 3) if upd else None,
+        "overhead_ms": round(1e3 * (_med(upd) - cfg.fake_rollout_s * (-(-(K + 1) // n_workers))), 3),
+        "decode_us": round(1e6 * _med(probe.decode_cpu), 2), "accept_us": round(1e6 * _med(probe.accept_cpu), 2),
+        "assign_put_us": round(1e6 * _med(probe.assign_cpu), 2), "tell_ms": round(1e3 * tell, 3),
+        "cpu_per_result_us": round(1e6 * (per_msg / per_worker + tell / (K + 1)), 2),
+        "absorb_per_s_cpu": round(1.0 / (per_msg / per_worker + tell / (K + 1)), 1),
+        "absorb_per_s_wall": round(wall_rate, 1),
+        "results_per_s_end_to_end": round((K + 1) / _med(upd), 1),
+        "run_s": round(wall, 2),
+        "dropped": learner.rejects.snapshot(),
+    }

@@ -1,0 +1,64 @@
+"""``pi2 local`` measured through its Python API (:func:`pi2_dist.service.local.run_local`): a router,
+W worker processes and the learner over Zenoh on loopback, learner bookkeeping, files and update included."""
+
+from __future__ import annotations
+
+import logging
+import tempfile
+import time
+from pathlib import Path
+
+from pi2_dist.learner.distributed import LearnerConfig
+from pi2_dist.service.local import run_local as pi2_local
+
+from .common import BenchConfig, Measurement, TimedTell, record
+from .wire import WireMonitor
+
+
+def run_local(cfg: BenchConfig, *, task_name: str | None = None, workers: int | None = None,
+              rollouts: int | None = None, reuse: int | None = None, updates: int | None = None,
+              monitor: bool = False) -> tuple[Measurement, dict]:
+    """Run ``pi2 local`` and time every update.
+
+    Throughput: rollouts over the intervals between consecutive ``tell`` returns (a whole cycle:
+    files of the previous update, ask, broadcast, gather, tell). Update latency: the learner's own
+    ``update_s`` from ``curve.csv`` (job broadcast → last result → new θ). With ``monitor`` the
+    bytes on the run's keys are counted (:class:`~pi2_dist.bench.wire.WireMonitor`).
+    """
+    W = workers or cfg.workers
+    K = cfg.rollouts if rollouts is None else rollouts
+    U = (cfg.updates + cfg.warmup) if updates is None else updates
+    name = task_name or cfg.task
+    holder: dict = {}
+    with tempfile.TemporaryDirectory(prefix="pi2-bench-") as tmp:
+        lcfg = LearnerConfig(task=name, updates=U, rollouts=K, seed=cfg.seed, out=Path(tmp) / "run",
+                             reuse=cfg.reuse if reuse is None else reuse, noise="rollout", annealing="linear",
+                             progress=False, run_id=f"bench-{name}-w{W}-{time.time_ns() % 10**8}")
+
+        def on_learner(learner) -> None:
+            holder["learner"] = learner
+            holder["timed"] = TimedTell(learner.opt)
+            if monitor:
+                holder["mon"] = WireMonitor(learner.cfg.connect, learner.run_id)
+
+        pi2_log = logging.getLogger("pi2")
+        level = pi2_log.level
+        pi2_log.setLevel(logging.WARNING)
+        t0 = time.perf_counter()
+        try:
+            curve = pi2_local(lcfg, workers=W, threads=1, on_learner=on_learner)
+        finally:
+            pi2_log.setLevel(level)
+            wire = holder["mon"].close() if "mon" in holder else {}
+        wall = time.perf_counter() - t0
+        learner, timed = holder["learner"], holder["timed"]
+    m = Measurement("local", note=f"pi2 local, {W} workers x 1 thread; whole run incl. start-up {wall:.2f} s")
+    for k in range(1, len(timed.ends)):
+        record(m, k, max(cfg.warmup, 1), timed.rows[k], timed.ends[k] - timed.ends[k - 1], timed.times[k])
+    # latency: the learner's ask → tell, without the files written after it
+    m.update_s = [float(learner.extra[u]["update_s"]) for u in sorted(learner.extra) if u >= max(cfg.warmup, 1)]
+    m.costs = [r.cost for r in curve]
+    if wire:
+        wire["workers"] = W
+        wire["rollouts"] = int(sum(timed.rows))
+    return m, wire

@@ -1,0 +1,275 @@
+"""Run every measurement of ``pi2 bench`` in one process, one after the other on the same cores, and
+turn them into the report (a JSON-able dict), the table and the scaling plot."""
+
+from __future__ import annotations
+
+import logging
+import os
+import platform
+import time
+from collections.abc import Callable
+
+from pi2_dist.core import registry
+
+from . import baselines, wire
+from .common import BenchConfig
+
+log = logging.getLogger("pi2.bench")
+
+SECTIONS = ("raw", "local", "pool", "ray", "latency", "wire", "capacity", "scaling", "work")
+
+
+def machine() -> dict:
+    """What the numbers were measured on."""
+    import mujoco
+    import numpy
+    import zenoh
+
+    cpu = platform.processor() or ""
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    cpu = line.split(":", 1)[1].strip()
+                    break
+    except OSError:
+        pass
+    try:
+        import ray
+
+        ray_v = ray.__version__
+    except Exception:
+        ray_v = None
+    return {"cpu": cpu, "cores": os.cpu_count(), "load_avg": list(os.getloadavg()), "python": platform.python_version(),
+            "numpy": numpy.__version__, "mujoco": mujoco.__version__, "zenoh": getattr(zenoh, "__version__", "?"),
+            "ray": ray_v, "platform": platform.platform(), "time_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
+
+
+def run_bench(cfg: BenchConfig, *, say: Callable[[str], None] = print, scaling: tuple[int, ...] = ()) -> dict:
+    """All sections of ``cfg.sections`` → the report dict (see ``docs/performance.md``)."""
+    from .capacity import run_capacity
+    from .local import run_local
+    from .raw import run_raw, run_sim_only
+    from .work import learner_work
+
+    sec = set(cfg.sections)
+    task = registry.make(cfg.task)
+    lay = task.layout
+    rep: dict = {"machine": machine(), "config": cfg.to_dict(),
+                 "task": {"name": cfg.task, "describe": task.describe(), "params": lay.n_dof * lay.n_basis,
+                          "n_steps": lay.n_steps, "rollouts_per_update": cfg.rollouts - cfg.reuse + 1}}
+    thr: dict = {}
+    curves: dict = {}
+    notes: list[str] = []
+
+    def keep(m) -> None:
+        thr[m.mode] = m.summary()
+        curves[m.mode] = m.costs
+        say(f"  {m.mode:9s} {m.rollouts_per_s:10.1f} rollouts/s   update {thr[m.mode]['update_ms_median']:8.3f} ms"
+            f"   tell {thr[m.mode]['tell_ms_median']:.3f} ms")
+
+    say(f"pi2 bench: {cfg.task} ({task.describe()}), W={cfg.workers}, K={cfg.rollouts}, reuse={cfg.reuse}, "
+        f"U={cfg.updates}+{cfg.warmup} warm-up")
+    if "raw" in sec:
+        thr["sim_only"] = run_sim_only(cfg).summary()
+        say(f"  sim_only  {thr['sim_only']['rollouts_per_s']:10.1f} rollouts/s   (one batch of 64, no learner)")
+        keep(run_raw(cfg))
+    wire_counts: dict = {}
+    if "local" in sec:
+        m, wire_counts = run_local(cfg, monitor="wire" in sec)
+        keep(m)
+    pool_runner = ray_runner = None
+    try:
+        if "pool" in sec or ("latency" in sec and "pool" in sec):
+            pool_runner = baselines.PoolRunner(cfg.workers)
+            keep(pool_runner.run(cfg))
+        if "ray" in sec:
+            why = baselines.ray_available()
+            if why:
+                notes.append(why)
+                say("  " + why)
+            else:
+                ray_runner = baselines.RayRunner(cfg.workers)
+                keep(ray_runner.run(cfg))
+        if "raw" in sec:  # the limit again, after the others: the larger of the two is the limit
+            m = run_raw(cfg)
+            m.mode = "raw_again"
+            keep(m)
+        if "latency" in sec:
+            say(f"update latency on the tiny task {cfg.tiny_task} (K={cfg.tiny_rollouts}, no reuse):")
+            lat: dict = {}
+            kw = dict(task_name=cfg.tiny_task, rollouts=cfg.tiny_rollouts, reuse=0, updates=cfg.tiny_updates)
+            for mode, fn in (("raw", lambda: run_raw(cfg, **kw, threads=1)),
+                             ("local", lambda: run_local(cfg, **kw)[0]),
+                             ("pool", (lambda: pool_runner.run(cfg, **kw)) if pool_runner else None),
+                             ("ray", (lambda: ray_runner.run(cfg, **kw)) if ray_runner else None)):
+                if fn is None:
+                    continue
+                m = fn()
+                lat[mode] = m.summary()
+                say(f"  {mode:9s} update {lat[mode]['update_ms_median']:8.3f} ms (median), "
+                    f"{lat[mode]['update_ms_p90']:.3f} ms (p90)")
+            rep["latency"] = lat
+    finally:
+        if ray_runner is not None:
+            ray_runner.close()
+        if pool_runner is not None:
+            pool_runner.close()
+    rep["throughput"] = thr
+    if "wire" in sec:
+        w = {"measured": wire.per_rollout(wire_counts) if wire_counts else {},
+             "result_B_per_rollout_codec": round(wire.result_bytes(task, metrics=1), 1), **wire.eps_design(task)}
+        rep["wire"] = w
+        say(f"bytes per rollout: {w['measured'].get('total_B', float('nan'))} on the wire "
+            f"(result {w['measured'].get('result_B', '?')}); a design shipping ε: {w['eps_B']} "
+            f"(D·B = {w['params']}, N = {w['n_steps']})")
+    if "scaling" in sec and scaling:
+        say(f"scaling of pi2 local on {cfg.task}:")
+        pts = []
+        for W in scaling:
+            m, _ = run_local(cfg, workers=W)
+            s = m.summary()
+            pts.append({"workers": W, "rollouts_per_s": s["rollouts_per_s"], "update_ms": s["update_ms_median"]})
+            say(f"  W={W:3d} {s['rollouts_per_s']:10.1f} rollouts/s   update {s['update_ms_median']:.3f} ms")
+        rep["scaling"] = pts
+    if "capacity" in sec:
+        say(f"learner capacity: fake workers, {1e3 * cfg.fake_rollout_s:g} ms per rollout, "
+            f"{cfg.fake_processes} processes:")
+        pts = []
+        extra_w = min(100, max(cfg.fake_workers))
+        runs = [(W, 1) for W in cfg.fake_workers] + [(extra_w, pw) for pw in cfg.fake_per_worker if pw > 1]
+        for W, pw in runs:
+            try:
+                p = run_capacity(cfg, W, per_worker=pw)
+            except Exception as e:  # report the point as failed, keep the rest of the bench
+                log.exception("capacity point W=%d failed", W)
+                p = {"workers": W, "rollouts_per_result": pw, "error": f"{type(e).__name__}: {e}"}
+            pts.append(p)
+            if "error" in p:
+                say(f"  W={W:4d} failed: {p['error']}")
+            else:
+                say(f"  W={W:4d} x{pw:<3d} update {p['update_ms']:8.2f} ms (ideal {p['fake_rollout_ms'] * -(-p['rollouts_per_update'] // W):g}); CPU "
+                    f"{p['cpu_per_result_us']:.1f} us/result → {p['absorb_per_s_cpu']:.0f} results/s; burst absorbed "
+                    f"at {p['absorb_per_s_wall']:.0f}/s")
+        rep["capacity"] = pts
+    if "work" in sec:
+        big = learner_work(50, 10, 10, 250)
+        here = learner_work(lay.n_dof, lay.n_basis, cfg.rollouts, lay.n_steps, reuse=cfg.reuse)
+        rep["work"] = {"50x10_K10_N250": big, "task": here}
+        say(f"learner's own work (tell): {big['tell_ms']:.2f} ms for 50 DOF x 10 kernels, K=10, N=250; "
+            f"{here['tell_ms']:.3f} ms for {cfg.task}")
+    if "raw" in thr and "raw_again" in thr:
+        best = max(thr["raw"]["rollouts_per_s"], thr["raw_again"]["rollouts_per_s"])
+        thr["limit_rollouts_per_s"] = best
+    eq = [k for k in curves if k not in ("raw_again",)]
+    if len(eq) > 1:
+        ref = curves[eq[0]]
+        rep["curves_equal"] = {k: curves[k] == ref for k in eq}
+    rep["machine"]["load_avg_end"] = list(os.getloadavg())
+    rep["notes"] = notes
+    rep["targets"] = targets(rep)
+    return rep
+
+
+def _get(d: dict, *path, default=float("nan")):
+    for p in path:
+        if not isinstance(d, dict) or p not in d:
+            return default
+        d = d[p]
+    return d
+
+
+def targets(rep: dict) -> list[dict]:
+    """The issue's targets, with the measured value and whether it is met."""
+    thr = rep.get("throughput", {})
+    lim = thr.get("limit_rollouts_per_s", _get(thr, "raw", "rollouts_per_s"))
+    local = _get(thr, "local", "rollouts_per_s")
+    out = []
+
+    def add(name, value, goal, ok):
+        out.append({"target": name, "value": value, "goal": goal, "met": bool(ok) if value == value else None})
+
+    r = local / lim if lim == lim and lim else float("nan")
+    add("pi2 local / raw limit", round(r, 4), ">= 0.90", r >= 0.9)
+    ray_r = _get(thr, "ray", "rollouts_per_s")
+    add("pi2 local / Ray throughput", round(local / ray_r, 3) if ray_r == ray_r else float("nan"), ">= 1", local >= ray_r)
+    lat = rep.get("latency", {})
+    lr, ll = _get(lat, "ray", "update_ms_median"), _get(lat, "local", "update_ms_median")
+    add("Ray / pi2 local update latency (tiny task)", round(lr / ll, 3) if ll == ll and lr == lr else float("nan"),
+        ">= 5", lr / ll >= 5 if ll == ll and lr == lr else False)
+    caps = [p for p in rep.get("capacity", []) if "absorb_per_s_cpu" in p]
+    for pw in sorted({p.get("rollouts_per_result", 1) for p in caps}):
+        best = max(p["absorb_per_s_cpu"] for p in caps if p.get("rollouts_per_result", 1) == pw)
+        add(f"learner absorbs rollouts/s, {pw} per result message (its CPU)", best, ">= 20000", best >= 20000)
+    w = rep.get("work", {})
+    if w:
+        big = w["50x10_K10_N250"]["tell_ms"]
+        add("learner work, 50x10 K=10 N=250 (ms)", big, "<= 20", big <= 20)
+    frac = _get(thr, "local", "tell_fraction")
+    add("learner work / update wall (this task)", frac, "<= 0.05", frac <= 0.05)
+    wr = rep.get("wire", {})
+    if wr:
+        add("result bytes per rollout depend on D·B", "no (q is (n,N))", "independent", True)
+    return out
+
+
+def table(rep: dict) -> str:
+    """Markdown table of one report (the rows of ``docs/performance.md``)."""
+    thr = rep.get("throughput", {})
+    lines = [f"**{rep['task']['name']}** — {rep['task']['describe']}; W={rep['config']['workers']}, "
+             f"K={rep['config']['rollouts']}, reuse={rep['config']['reuse']} "
+             f"({rep['task']['rollouts_per_update']} rollouts simulated per update)", "",
+             "| mode | rollouts/s | vs limit | update ms (median) | learner tell ms |", "|---|---:|---:|---:|---:|"]
+    lim = thr.get("limit_rollouts_per_s", _get(thr, "raw", "rollouts_per_s"))
+    for k in ("sim_only", "raw", "raw_again", "local", "pool", "ray"):
+        if k in thr:
+            s = thr[k]
+            lines.append(f"| {k} | {s['rollouts_per_s']:.1f} | {s['rollouts_per_s'] / lim:.1%} | "
+                         f"{s['update_ms_median']:.3f} | {s['tell_ms_median']:.3f} |")
+    lat = rep.get("latency")
+    if lat:
+        lines += ["", f"Update latency, tiny task {rep['config']['tiny_task']} (K={rep['config']['tiny_rollouts']}):", "",
+                  "| mode | median ms | p90 ms |", "|---|---:|---:|"]
+        for k, s in lat.items():
+            lines.append(f"| {k} | {s['update_ms_median']:.3f} | {s['update_ms_p90']:.3f} |")
+    if rep.get("targets"):
+        lines += ["", "| target | measured | goal | met |", "|---|---:|---:|:-:|"]
+        for t in rep["targets"]:
+            lines.append(f"| {t['target']} | {t['value']} | {t['goal']} | {'yes' if t['met'] else 'no'} |")
+    return "\n".join(lines)
+
+
+def plot(reports: list[dict], path) -> None:
+    """Scaling figure: rollouts/s of ``pi2 local`` vs real workers, update latency vs fake workers."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, (a, b) = plt.subplots(1, 2, figsize=(10, 4))
+    for rep in reports:
+        pts = rep.get("scaling") or []
+        if pts:
+            a.plot([p["workers"] for p in pts], [p["rollouts_per_s"] for p in pts], "o-", label=rep["task"]["name"])
+            lim = rep.get("throughput", {}).get("limit_rollouts_per_s")
+            if lim:
+                a.axhline(lim, ls=":", color=a.lines[-1].get_color())
+    a.set_xlabel("worker processes (pi2 local, 1 thread each)")
+    a.set_ylabel("rollouts/s")
+    a.set_yscale("log")
+    a.set_title("throughput (dotted: in-process limit)")
+    a.legend(fontsize=8)
+    for rep in reports:
+        caps = [p for p in rep.get("capacity", []) if "update_ms" in p and p.get("rollouts_per_result", 1) == 1]
+        if caps:
+            xs = [p["workers"] for p in caps]
+            b.plot(xs, [p["update_ms"] for p in caps], "o-", label=f"update latency ({rep['task']['name']} run)")
+            b.plot(xs, [p["fake_rollout_ms"] for p in caps], "k:", label="fake rollout duration")
+    b.set_xscale("log")
+    b.set_xlabel("fake workers (Zenoh sessions)")
+    b.set_ylabel("update latency, ms")
+    b.set_title("learner: broadcast → last result → new θ")
+    b.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
