@@ -53,7 +53,7 @@ def test_round_trips_are_exact():
     rb = decode(encode(r), codec.Result)
     assert rb.q.tobytes() == r.q.tobytes()  # bitwise
     assert np.isnan(rb.metrics["via_error"][-1])
-    for m in (codec.Assign("r1", "e1", 0, "w0", 1, (-1, 0), 5.0), codec.Decline("r1", "e1", 0, "w0", 1, "no"),
+    for m in (codec.Assign("r1", "e1", 0, "w0", 1, (-1, 0), 5.0, codec.digest(b"x")), codec.Decline("r1", "e1", 0, "w0", 1, "no"),
               codec.ParamsRequest("r1", "e1", 0, "w0", (0, 1)),
               codec.Params("r1", "e1", 0, (0,), np.zeros((1, 50, 2, 10)))):
         assert type(decode(encode(m))) is type(m)
@@ -109,6 +109,18 @@ def test_bad_results_are_refused_with_a_reason(mutate, why):
     d = wire(result())
     mutate(d)
     assert reason(pack(d), codec.Result) == why
+
+
+def test_assignments_name_their_job_by_digest():
+    j = encode(job())
+    assert codec.digest(j) == codec.digest(bytes(j)) and len(codec.digest(j)) == 32
+    flipped = bytearray(j)
+    flipped[-5] ^= 1
+    assert codec.digest(bytes(flipped)) != codec.digest(j)
+    d = wire(codec.Assign("r1", "e1", 0, "w0", 1, (-1, 0), 5.0, codec.digest(j)))
+    for bad in ("XYZ", "0" * 31, "G" * 32, 5):
+        d["job"] = bad
+        assert reason(pack(d), codec.Assign) == "field"
 
 
 def test_garbage_size_and_type_expectations():

@@ -99,6 +99,7 @@ class DistributedLearner:
         self.events: queue.Queue = queue.Queue()
         self.session: zenoh.Session | None = None
         self._job_bytes: bytes | None = None
+        self._job_digest = ""
         self._batch = None
         self._stop = False
         meta = resume_meta or {}
@@ -213,7 +214,7 @@ class DistributedLearner:
                 if t.backup_of is not None:
                     log.info("backup of ticket %d (a suspect worker's) given to %s", t.backup_of, t.worker)
                 a = codec.Assign(self.run_id, self.epoch, self.sched.update, t.worker, t.ticket, t.indices,
-                                 t.deadline - now)
+                                 t.deadline - now, self._job_digest)
                 put(self.session, keys.assign(self.run_id, t.worker), codec.encode(a))
             self._warn_idle(now)
             if on_tick is not None:
@@ -330,6 +331,7 @@ class DistributedLearner:
                 b = self.opt.ask()
                 self._batch = b
                 self._job_bytes = codec.encode(self._job(b))
+                self._job_digest = codec.digest(self._job_bytes)
                 put(s, keys.job(self.run_id), self._job_bytes)
                 self.sched.begin(b.update, b.indices)
                 self._gather(on_tick)

@@ -12,6 +12,7 @@ Shapes: ``D`` DOFs, ``B`` kernels, ``N`` time steps, ``n`` rollouts of the messa
 
 from __future__ import annotations
 
+import hashlib
 import logging
 import math
 import threading
@@ -90,6 +91,7 @@ class Assign:
     ticket: int
     indices: tuple[int, ...]
     deadline: float
+    job: str  # digest (:func:`digest`) of the job message these rollouts belong to
 
 
 @dataclass(frozen=True)
@@ -181,6 +183,12 @@ def encode(msg: Message) -> bytes:
     return msgpack.packb(body, use_bin_type=True)
 
 
+def digest(data: bytes) -> str:
+    """The id of a message's bytes: BLAKE2b-128, 32 lowercase hex characters. Assignments name their
+    job by it, so a worker never runs rollouts against a corrupted or substituted copy of the job."""
+    return hashlib.blake2b(data, digest_size=16).hexdigest()
+
+
 # --- decoding -------------------------------------------------------------------------------------
 def decode(data: bytes, expect: tuple[type, ...] | type | None = None) -> Message:
     """Parse and validate one message; raises :class:`CodecError` (never anything else)."""
@@ -237,6 +245,12 @@ class _Fields:
         v = self._get(key)
         if not isinstance(v, str) or not NAME_RE.match(v):
             self.fail("field", key, f"must be 1-64 chars of [A-Za-z0-9_.-], got {v!r:.70}")
+        return v
+
+    def digest(self, key: str) -> str:
+        v = self._get(key)
+        if not isinstance(v, str) or len(v) != 32 or any(c not in "0123456789abcdef" for c in v):
+            self.fail("field", key, f"must be 32 lowercase hex characters, got {v!r:.40}")
         return v
 
     def text(self, key: str, v=None) -> str:
@@ -343,7 +357,7 @@ def _job(f: _Fields) -> Job:
 def _assign(f: _Fields) -> Assign:
     return Assign(run=f.name("run"), epoch=f.name("epoch"), update=f.int("update", 0, MAX_UPDATE),
                   worker=f.name("worker"), ticket=f.int("ticket", 0, MAX_TICKET), indices=f.indices("indices"),
-                  deadline=f.float("deadline", 0.0, 1e7))
+                  deadline=f.float("deadline", 0.0, 1e7), job=f.digest("job"))
 
 
 def _result(f: _Fields) -> Result:

@@ -74,8 +74,8 @@ class Worker:
         self.token_key = keys.worker_token(self.caps)
         self.rejects = codec.Rejects(log)
         self.assignments: queue.Queue[codec.Assign] = queue.Queue()
-        self._jobs: OrderedDict[tuple[str, str, int], codec.Job] = OrderedDict()  # (run, epoch, update)
-        self._latest: dict[tuple[str, str], int] = {}  # (run, epoch) -> newest update seen
+        self._jobs: OrderedDict[str, codec.Job] = OrderedDict()  # digest -> job (first copy wins)
+        self._latest: dict[tuple[str, str], int] = {}  # (run, epoch) -> newest update run
         self._lock = threading.Lock()
         self._built: dict[str, Task] = {}
         self.stop = threading.Event()
@@ -84,8 +84,9 @@ class Worker:
 
     # --- callbacks (Zenoh threads): decode, validate, queue ------------------------------------
     def _on_job(self, sample: zenoh.Sample) -> None:
+        data = sample.payload.to_bytes()
         try:
-            job = codec.decode(sample.payload.to_bytes(), codec.Job)
+            job = codec.decode(data, codec.Job)
         except codec.CodecError as e:
             self.rejects.add(e.reason, e.detail, "job")
             return
@@ -94,15 +95,14 @@ class Worker:
             return
         if self.cfg.runs and job.run not in self.cfg.runs:
             return
-        self._remember(job)
+        self._remember(codec.digest(data), job)
 
-    def _remember(self, job: codec.Job) -> None:
+    def _remember(self, digest: str, job: codec.Job) -> None:
         with self._lock:
-            self._jobs[(job.run, job.epoch, job.update)] = job
-            while len(self._jobs) > 16:
-                self._jobs.popitem(last=False)
-            k = (job.run, job.epoch)
-            self._latest[k] = max(self._latest.get(k, -1), job.update)
+            if digest not in self._jobs:
+                self._jobs[digest] = job
+                while len(self._jobs) > 32:
+                    self._jobs.popitem(last=False)
 
     def _on_assign(self, sample: zenoh.Sample) -> None:
         try:
@@ -119,26 +119,30 @@ class Worker:
 
     # --- main thread --------------------------------------------------------------------------
     def _job_for(self, a: codec.Assign) -> codec.Job | None:
-        k = (a.run, a.epoch, a.update)
+        """The job an assignment names (by digest): cached from the broadcast, or asked for."""
         with self._lock:
-            job = self._jobs.get(k)
-        if job is not None:
-            return job
-        # joined mid-update (or missed the broadcast): ask the learner for its current job
-        replies = self.session.get(keys.job(a.run), consolidation=zenoh.ConsolidationMode.NONE,
-                                   timeout=self.cfg.job_timeout)
-        for reply in replies:
-            if reply.ok is None:
-                continue
-            try:
-                j = codec.decode(reply.ok.payload.to_bytes(), codec.Job)
-            except codec.CodecError as e:
-                self.rejects.add(e.reason, e.detail, "job reply")
-                continue
-            if j.run == a.run:
-                self._remember(j)
-        with self._lock:
-            return self._jobs.get(k)
+            job = self._jobs.get(a.job)
+        if job is None:
+            # joined mid-update (or missed the broadcast): ask the learner for its current job
+            replies = self.session.get(keys.job(a.run), consolidation=zenoh.ConsolidationMode.NONE,
+                                       timeout=self.cfg.job_timeout)
+            for reply in replies:
+                if reply.ok is None:
+                    continue
+                data = reply.ok.payload.to_bytes()
+                if codec.digest(data) != a.job:
+                    continue  # another job (or a forged one): not what this assignment names
+                try:
+                    self._remember(a.job, codec.decode(data, codec.Job))
+                except codec.CodecError as e:
+                    self.rejects.add(e.reason, e.detail, "job reply")
+            with self._lock:
+                job = self._jobs.get(a.job)
+        if job is not None and (job.run, job.epoch, job.update) != (a.run, a.epoch, a.update):
+            self.rejects.add("mismatch", f"assignment for update {a.update} names a job of update {job.update}",
+                             "assign")
+            return None
+        return job
 
     def _stale(self, a: codec.Assign) -> bool:
         with self._lock:
@@ -163,6 +167,9 @@ class Worker:
             log.warning("run %s update %d: job not available (learner gone?); skipping ticket %d",
                         a.run, a.update, a.ticket)
             return
+        with self._lock:
+            k = (a.run, a.epoch)
+            self._latest[k] = max(self._latest.get(k, -1), a.update)
         if job.task not in self.tasks:
             return self._decline(a, f"task {job.task} is not served by this worker")
         try:
