@@ -104,6 +104,13 @@ class MuJoCoViaPointArm(ViaPointArmBase):
                 v[bad] = np.nan
         return signals, res.ok
 
+    def render_spec(self, theta: np.ndarray):
+        """``(model, state0, ctrl (S,nu), camera)`` of the noiseless rollout of ``theta (D,B)``
+        (for ``pi2 render``)."""
+        sim = self.simulator()
+        traj = self._dmp.run(np.asarray(theta, float)[None])
+        return sim.model, self._state0.copy(), self.controls(traj)[0], "top"
+
     def describe(self) -> str:
         return (super().describe() + f"; MuJoCo h={self.layout.dt / self.substeps:g} s x {self.substeps} substeps")
 

@@ -175,3 +175,16 @@ def test_another_process_computes_the_same_bits(arm10):
     r = run_rollouts(arm10, run_seed=11, update=3, theta=np.full((10, 10), 5.0), sigma=arm10.sigma0(),
                      noise_mode="rollout", indices=[-1, 0, 1, 2], threads=1)
     assert out.stdout.strip() == hashlib.sha256(r.q.tobytes() + r.phi.tobytes()).hexdigest()
+
+
+def test_render_spec_replays_the_noiseless_rollout(arm2):
+    theta = np.random.default_rng(0).normal(0, 50, (2, 10))
+    model, state0, ctrl, camera = arm2.render_spec(theta)
+    assert ctrl.shape == (250, 2) and mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, camera) >= 0
+    d = mujoco.MjData(model)
+    mujoco.mj_setState(model, d, state0, mujoco.mjtState.mjSTATE_FULLPHYSICS)
+    for t in range(150):
+        d.ctrl[:] = ctrl[t]
+        mujoco.mj_step(model, d)
+    sig, _ = arm2.execute(arm2.dmp().run(theta[None]))
+    assert np.array_equal(d.qpos, sig["qpos"][0, 29])  # the state at 300 ms
