@@ -447,3 +447,67 @@ def test_a_worker_that_never_delivers_costs_one_deadline_not_one_per_update(flee
     assert "backup of ticket" in log and set(rollout_workers(out)) == {"honest"}
     assert took < 30, f"{took:.1f} s"
     _no_double_counting(out)
+
+
+CORRUPTER = r'''
+"""Republishes a valid but altered copy of every job, assignment and result it sees (θ shifted,
+indices rotated, costs changed): none of them may change the learning curve."""
+import sys, time
+import msgpack, numpy as np, zenoh
+
+conf = zenoh.Config()
+conf.insert_json5("mode", '"client"')
+conf.insert_json5("connect/endpoints", f'["{sys.argv[1]}"]')
+conf.insert_json5("scouting/multicast/enabled", "false")
+s = zenoh.open(conf)
+seen = 0
+
+def bend(arr, delta):
+    a = np.frombuffer(arr["bytes"], "<f8") + delta
+    return {**arr, "bytes": a.tobytes()}
+
+def on(sample):
+    global seen
+    try:
+        m = msgpack.unpackb(sample.payload.to_bytes())
+        if m.get("corrupted"):
+            return
+        m["corrupted"] = True
+        if m["type"] == "job":
+            m["theta"] = bend(m["theta"], 1.0)
+        elif m["type"] == "assign":
+            m["indices"] = m["indices"][1:] + m["indices"][:1]
+        elif m["type"] == "result":
+            m["q"] = bend(m["q"], -1e6)
+        else:
+            return
+        seen += 1
+        s.put(str(sample.key_expr), msgpack.packb(m), congestion_control=zenoh.CongestionControl.BLOCK)
+        if seen % 20 == 1:
+            print("corrupted", seen, flush=True)
+    except Exception as e:
+        print("error", e, flush=True)
+
+sub = s.declare_subscriber("pi2/v1/run/**", on)
+print("up:", flush=True)
+while True:
+    time.sleep(1)
+'''
+
+
+def test_corrupted_copies_of_jobs_assignments_and_results_do_not_bend_theta(fleet, tmp_path):
+    ep = fleet.router()
+    script = tmp_path / "corrupter.py"
+    script.write_text(CORRUPTER)
+    log = open(tmp_path / "corrupter.log", "w")
+    fleet.procs["corrupter"] = subprocess.Popen([sys.executable, str(script), ep], stdout=log,
+                                                stderr=subprocess.STDOUT, env={**os.environ, "PYTHONUNBUFFERED": "1"})
+    fleet.worker("w0", ep)
+    fleet.worker("w1", ep)
+    wait_for(lambda: all("up:" in fleet.log(w) for w in ("w0", "w1", "corrupter")), 30, "fleet up")
+    out = tmp_path / "run"
+    fleet.learner("learner", ep, out, updates=10, rollouts=8, seed=16)
+    assert fleet.wait("learner") == 0, fleet.log("learner")
+    assert "corrupted" in fleet.log("corrupter")
+    assert_same_curve(out, KIN, 10, 8, 16, fleet.log("learner"))
+    _no_double_counting(out)
