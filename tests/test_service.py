@@ -266,6 +266,7 @@ def test_learner_without_workers_says_so_waits_and_stops_cleanly_on_ctrl_c(fleet
     fleet.start("resumed", "learner", "--resume", str(out), "--connect", ep, "--no-progress")
     assert fleet.wait("resumed") == 0, fleet.log("resumed")
     assert_same_curve(out, KIN, 3, 4, 9)
+    assert (out / "rollouts.csv").read_text().startswith("update,index,worker,start,end,status\n")
 
 
 @pytest.mark.parametrize("args, needle", [

@@ -259,8 +259,11 @@ class DistributedLearner:
         path = self.cfg.out / "rollouts.csv"
         if not path.exists():
             return
+        if not self.rollout_rows:
+            path.unlink()
+            return
         lines = path.read_text().splitlines(keepends=True)
-        path.write_text("".join(lines[: 1 + self.rollout_rows]) if self.rollout_rows else "")
+        path.write_text("".join(lines[: 1 + self.rollout_rows]))
 
     def elapsed(self) -> float:
         return self.elapsed0 + time.monotonic() - self.t_start
