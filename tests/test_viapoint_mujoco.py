@@ -188,3 +188,13 @@ def test_render_spec_replays_the_noiseless_rollout(arm2):
         mujoco.mj_step(model, d)
     sig, _ = arm2.execute(arm2.dmp().run(theta[None]))
     assert np.array_equal(d.qpos, sig["qpos"][0, 29])  # the state at 300 ms
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("d", [2, 10, 50])
+def test_learns_the_via_point_within_1cm(d):
+    """Issue 2's acceptance: K=10, reuse 5, at most 100 updates, within 1 cm (docs/results.md)."""
+    task = registry.make(f"viapoint-{d}")
+    opt = PI2.for_task(task, n_updates=100, n_rollouts=10, n_reuse=5, seed=0)
+    curve = run_inprocess(task, opt, threads=2)
+    assert curve[-1].metrics["via_error"] < 0.01
