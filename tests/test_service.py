@@ -285,11 +285,23 @@ def test_learner_without_workers_says_so_waits_and_stops_cleanly_on_ctrl_c(fleet
     (["worker", "--config", "missing.json5"], "cannot read config"),
     (["router", "--listen", "bogus"], "bad endpoint"),
 ])
-def test_bad_input_is_one_line_and_exit_2(tmp_path, args, needle):
-    p = subprocess.run([*PI2, *args], capture_output=True, text=True, timeout=30, cwd=tmp_path)
-    assert p.returncode == 2, (p.stdout, p.stderr)
-    lines = [ln for ln in p.stderr.splitlines() if ln.strip()]
-    assert len(lines) == 1 and lines[0].startswith("pi2: error:") and needle in lines[0], p.stderr
+def test_bad_input_is_one_line_and_exit_2(tmp_path, monkeypatch, args, needle):
+    from typer.testing import CliRunner
+
+    from pi2_dist.cli import app
+
+    monkeypatch.chdir(tmp_path)
+    r = CliRunner().invoke(app, args)
+    assert r.exit_code == 2, (r.stdout, r.stderr, r.exception)
+    lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
+    assert len(lines) == 1 and lines[0].startswith("pi2: error:") and needle in lines[0], r.stderr
+
+
+def test_bad_input_in_a_real_process_has_no_traceback(tmp_path):
+    p = subprocess.run([*PI2, "local", "--task", "nope", "--workers", "2", "--updates", "1", "--rollouts", "2",
+                        "--seed", "0", "--out", "X"], capture_output=True, text=True, timeout=30, cwd=tmp_path)
+    assert p.returncode == 2 and p.stderr.startswith("pi2: error: unknown task") and "Traceback" not in p.stderr
+    assert len(p.stderr.strip().splitlines()) == 1 and not (tmp_path / "X").exists()
 
 
 def _no_double_counting(out: Path) -> None:
