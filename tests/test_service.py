@@ -27,10 +27,10 @@ KIN = "viapoint-kin-2"
 
 
 @functools.lru_cache(maxsize=None)
-def reference(task: str, updates: int, rollouts: int, seed: int) -> tuple[float, ...]:
+def reference(task: str, updates: int, rollouts: int, seed: int, algo: str = "pi2") -> tuple[float, ...]:
     """The in-process learning curve (costs) the distributed runs must reproduce bit for bit."""
     t = registry.make(task)
-    opt = make_optimizer("pi2", t, n_updates=updates, n_rollouts=rollouts, n_reuse=min(5, rollouts - 1), seed=seed,
+    opt = make_optimizer(algo, t, n_updates=updates, n_rollouts=rollouts, n_reuse=min(5, rollouts - 1), seed=seed,
                          noise_mode="rollout", annealing="linear")
     run_inprocess(t, opt)
     return tuple(r.cost for r in opt.curve)
@@ -148,6 +148,20 @@ def test_local_matches_inprocess(tmp_path, workers):
     header = (out / "curve.csv").read_text().splitlines()[0]
     assert header.startswith("update,rollouts,cost")
     assert (out / "rollouts.csv").read_text().startswith("update,index,worker,start,end,status\n")
+
+
+@pytest.mark.parametrize("algo", ["pi2-cma", "cma-es"])  # a covariance factor / explicit samples on the wire
+def test_other_algorithms_over_the_wire(tmp_path, algo):
+    from pi2_dist.learner.algos import algo_names
+
+    if algo not in algo_names():
+        pytest.skip(f"{algo} is not registered")
+    out = tmp_path / "run"
+    p = subprocess.run([*PI2, "local", "--task", KIN, "--workers", "2", "--updates", "3", "--rollouts", "8",
+                        "--seed", "2", "--out", str(out), "--algo", algo, "--no-progress"], capture_output=True,
+                       text=True, timeout=90)
+    assert p.returncode == 0, p.stderr
+    assert costs(out) == reference(KIN, 3, 8, 2, algo), p.stderr
 
 
 def test_local_mujoco_arm(tmp_path):

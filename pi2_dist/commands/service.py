@@ -17,6 +17,7 @@ import typer
 from pi2_dist.core import registry
 from pi2_dist.core.noise import NOISE_MODES
 from pi2_dist.core.optimizer import ANNEALING
+from pi2_dist.learner.algos import algo_names
 
 from .common import fail
 
@@ -131,7 +132,6 @@ def worker_cmd(
 # --- learner / local ------------------------------------------------------------------------------
 def _run_config(config: Optional[Path], flags: dict, *, need_out: bool = True):
     """Defaults ← TOML ``[run]`` ← flags; validated. Returns ``(LearnerConfig, zenoh_config)``."""
-    from pi2_dist.learner.algos import algo_names
     from pi2_dist.learner.distributed import LearnerConfig
 
     settings, zconf = _split_config(config)
@@ -226,7 +226,7 @@ def learner_cmd(
     rollouts: Optional[int] = typer.Option(None, "--rollouts", "-K", help="rollouts per update (new + reused)"),
     seed: Optional[int] = typer.Option(None, "--seed", help="run seed"),
     out: Optional[Path] = typer.Option(None, "--out", help="run directory"),
-    algo: Optional[str] = typer.Option(None, "--algo", help="optimizer (pi2)"),
+    algo: Optional[str] = typer.Option(None, "--algo", help=f"optimizer: {', '.join(algo_names())} (default pi2)"),
     config: Optional[Path] = typer.Option(None, "--config", help="TOML run settings or Zenoh JSON5 file"),
     resume: Optional[Path] = typer.Option(None, "--resume", help="continue the run in this directory"),
     reuse: Optional[int] = typer.Option(None, "--reuse", help="best rollouts reused from the previous update (default min(5, K-1))"),
@@ -278,7 +278,7 @@ def local_cmd(
     seed: Optional[int] = typer.Option(None, "--seed", help="run seed"),
     out: Optional[Path] = typer.Option(None, "--out", help="run directory"),
     threads: int = typer.Option(1, "--threads", help="simulation threads per worker"),
-    algo: Optional[str] = typer.Option(None, "--algo", help="optimizer (pi2)"),
+    algo: Optional[str] = typer.Option(None, "--algo", help=f"optimizer: {', '.join(algo_names())} (default pi2)"),
     config: Optional[Path] = typer.Option(None, "--config", help="TOML run settings"),
     reuse: Optional[int] = typer.Option(None, "--reuse", help="best rollouts reused from the previous update (default min(5, K-1))"),
     noise: Optional[str] = typer.Option(None, "--noise", help=f"noise mode: {', '.join(NOISE_MODES)}"),
