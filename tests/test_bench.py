@@ -47,7 +47,7 @@ def test_seed_states_equal_numpy_seed_sequence():
     cases = [(0, 0), (2**32 - 1, 1), (2**32, 7), (2**63 - 1, 2**31 - 1)]
     cases += [(int(rng.integers(0, 2**63)), int(rng.integers(0, 2**31))) for _ in range(10)]
     for seed, upd in cases:
-        idx = [0, 1, 2**31 - 1, *map(int, rng.integers(0, 2**31, 5))]
+        idx = [0, 1, 2**31 - 1, *map(int, rng.integers(0, 2**31, 17))]  # >= 16: the vectorized seeding
         st = noise.seed_states(seed, upd, idx)
         for k, i in enumerate(idx):
             np.testing.assert_array_equal(st[k], np.random.SeedSequence([seed, upd, i]).generate_state(4, np.uint64))
@@ -89,7 +89,7 @@ def test_bench_smoke_over_real_processes(tmp_path):
     """A tiny `pi2 bench` end to end: raw, pi2 local, Pool, latency, wire, capacity, scaling, work."""
     out = tmp_path / "bench.json"
     cmd = [sys.executable, "-m", "pi2_dist.cli", "bench", "--task", "viapoint-kin-2", "--workers", "2",
-           "--updates", "2", "--warmup", "1", "--tiny-updates", "3", "--fake-workers", "3", "--fake-per-worker", "1",
+           "--updates", "2", "--warmup", "1", "--rounds", "2", "--tiny-updates", "3", "--fake-workers", "3", "--fake-per-worker", "1",
            "--fake-processes", "1", "--fake-updates", "2", "--scaling", "1", "--skip", "ray", "--json", str(out)]
     p = subprocess.run(cmd, capture_output=True, text=True, timeout=240)
     assert p.returncode == 0, p.stderr[-3000:]

@@ -20,6 +20,7 @@ class BenchConfig:
     workers: int = 2
     updates: int = 30
     warmup: int = 3
+    rounds: int = 3  # raw, local, pool, ray (and the tiny task) are run this many times, interleaved
     rollouts: int = 10
     reuse: int = 5
     seed: int = 0
@@ -79,6 +80,17 @@ class Measurement:
             "final_cost": self.costs[-1] if self.costs else float("nan"),
             "note": self.note,
         }
+
+
+def merge(ms: list[Measurement]) -> Measurement:
+    """One measurement of several rounds of the same mode (sums and concatenated lists)."""
+    out = Measurement(ms[0].mode, note=ms[0].note, costs=list(ms[0].costs))
+    for m in ms:
+        out.rollouts += m.rollouts
+        out.seconds += m.seconds
+        out.update_s += m.update_s
+        out.tell_s += m.tell_s
+    return out
 
 
 def _quantile(xs: list[float], p: float) -> float:

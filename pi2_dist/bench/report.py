@@ -6,13 +6,14 @@ from __future__ import annotations
 import logging
 import os
 import platform
+import statistics
 import time
 from collections.abc import Callable
 
 from pi2_dist.core import registry
 
 from . import baselines, wire
-from .common import BenchConfig
+from .common import BenchConfig, merge
 
 log = logging.getLogger("pi2.bench")
 
@@ -61,28 +62,26 @@ def run_bench(cfg: BenchConfig, *, say: Callable[[str], None] = print, scaling: 
     thr: dict = {}
     curves: dict = {}
     notes: list[str] = []
+    rounds: dict[str, list] = {}  # mode -> its Measurement of every round
 
-    def keep(m) -> None:
-        thr[m.mode] = m.summary()
-        curves[m.mode] = m.costs
-        say(f"  {m.mode:9s} {m.rollouts_per_s:10.1f} rollouts/s   update {thr[m.mode]['update_ms_median']:8.3f} ms"
-            f"   tell {thr[m.mode]['tell_ms_median']:.3f} ms")
+    def keep(m, r: int) -> None:
+        rounds.setdefault(m.mode, []).append(m)
+        curves.setdefault(m.mode, m.costs)
+        s = m.summary()
+        say(f"  [{r + 1}/{cfg.rounds}] {m.mode:6s} {m.rollouts_per_s:10.1f} rollouts/s   update "
+            f"{s['update_ms_median']:8.3f} ms   tell {s['tell_ms_median']:.3f} ms")
 
     say(f"pi2 bench: {cfg.task} ({task.describe()}), W={cfg.workers}, K={cfg.rollouts}, reuse={cfg.reuse}, "
-        f"U={cfg.updates}+{cfg.warmup} warm-up")
+        f"U={cfg.updates}+{cfg.warmup} warm-up, {cfg.rounds} interleaved rounds")
     if "raw" in sec:
         thr["sim_only"] = run_sim_only(cfg).summary()
         say(f"  sim_only  {thr['sim_only']['rollouts_per_s']:10.1f} rollouts/s   (one batch of 64, no learner)")
-        keep(run_raw(cfg))
     wire_counts: dict = {}
-    if "local" in sec:
-        m, wire_counts = run_local(cfg, monitor="wire" in sec)
-        keep(m)
     pool_runner = ray_runner = None
+    lat_rounds: dict[str, list] = {}
     try:
-        if "pool" in sec or ("latency" in sec and "pool" in sec):
+        if "pool" in sec:
             pool_runner = baselines.PoolRunner(cfg.workers)
-            keep(pool_runner.run(cfg))
         if "ray" in sec:
             why = baselines.ray_available()
             if why:
@@ -90,31 +89,48 @@ def run_bench(cfg: BenchConfig, *, say: Callable[[str], None] = print, scaling: 
                 say("  " + why)
             else:
                 ray_runner = baselines.RayRunner(cfg.workers)
-                keep(ray_runner.run(cfg))
-        if "raw" in sec:  # the limit again, after the others: the larger of the two is the limit
-            m = run_raw(cfg)
-            m.mode = "raw_again"
-            keep(m)
-        if "latency" in sec:
-            say(f"update latency on the tiny task {cfg.tiny_task} (K={cfg.tiny_rollouts}, no reuse):")
-            lat: dict = {}
-            kw = dict(task_name=cfg.tiny_task, rollouts=cfg.tiny_rollouts, reuse=0, updates=cfg.tiny_updates)
-            for mode, fn in (("raw", lambda: run_raw(cfg, **kw, threads=1)),
-                             ("local", lambda: run_local(cfg, **kw)[0]),
-                             ("pool", (lambda: pool_runner.run(cfg, **kw)) if pool_runner else None),
-                             ("ray", (lambda: ray_runner.run(cfg, **kw)) if ray_runner else None)):
-                if fn is None:
-                    continue
-                m = fn()
-                lat[mode] = m.summary()
-                say(f"  {mode:9s} update {lat[mode]['update_ms_median']:8.3f} ms (median), "
-                    f"{lat[mode]['update_ms_p90']:.3f} ms (p90)")
-            rep["latency"] = lat
+        kw = dict(task_name=cfg.tiny_task, rollouts=cfg.tiny_rollouts, reuse=0, updates=cfg.tiny_updates)
+        for r in range(cfg.rounds):  # interleaved, so that a change of load hits every mode alike
+            if "raw" in sec:
+                keep(run_raw(cfg), r)
+            if "local" in sec:
+                m, wc = run_local(cfg, monitor="wire" in sec and r == 0)
+                wire_counts = wc or wire_counts
+                keep(m, r)
+            if pool_runner is not None:
+                keep(pool_runner.run(cfg), r)
+            if ray_runner is not None:
+                keep(ray_runner.run(cfg), r)
+            if "latency" in sec:
+                for mode, fn in (("raw", lambda: run_raw(cfg, **kw, threads=1)),
+                                 ("local", lambda: run_local(cfg, **kw)[0]),
+                                 ("pool", (lambda: pool_runner.run(cfg, **kw)) if pool_runner else None),
+                                 ("ray", (lambda: ray_runner.run(cfg, **kw)) if ray_runner else None)):
+                    if fn is not None:
+                        m = fn()
+                        lat_rounds.setdefault(mode, []).append(m)
+                        say(f"  [{r + 1}/{cfg.rounds}] {mode:6s} tiny-task update {m.summary()['update_ms_median']:8.3f} ms")
     finally:
         if ray_runner is not None:
             ray_runner.close()
         if pool_runner is not None:
             pool_runner.close()
+    for mode, ms in rounds.items():
+        thr[mode] = merge(ms).summary()
+        thr[mode]["rounds_rollouts_per_s"] = [round(m.rollouts_per_s, 2) for m in ms]
+    if "raw" in rounds:
+        thr["limit_rollouts_per_s"] = thr["raw"]["rollouts_per_s"]
+        for mode in ("local", "pool", "ray"):
+            if mode in rounds:  # the ratio within each round, then its median: robust to load drift
+                per = [a.rollouts_per_s / b.rollouts_per_s for a, b in zip(rounds[mode], rounds["raw"])]
+                thr[mode]["vs_raw_by_round"] = [round(x, 4) for x in per]
+                thr[mode]["vs_raw_median"] = round(statistics.median(per), 4)
+    if lat_rounds:
+        lat = {}
+        for mode, ms in lat_rounds.items():
+            lat[mode] = merge(ms).summary()
+            lat[mode]["rounds_update_ms"] = [m.summary()["update_ms_median"] for m in ms]
+        rep["latency"] = lat
     rep["throughput"] = thr
     if "wire" in sec:
         w = {"measured": wire.per_rollout(wire_counts) if wire_counts else {},
@@ -158,10 +174,7 @@ def run_bench(cfg: BenchConfig, *, say: Callable[[str], None] = print, scaling: 
         rep["work"] = {"50x10_K10_N250": big, "task": here}
         say(f"learner's own work (tell): {big['tell_ms']:.2f} ms for 50 DOF x 10 kernels, K=10, N=250; "
             f"{here['tell_ms']:.3f} ms for {cfg.task}")
-    if "raw" in thr and "raw_again" in thr:
-        best = max(thr["raw"]["rollouts_per_s"], thr["raw_again"]["rollouts_per_s"])
-        thr["limit_rollouts_per_s"] = best
-    eq = [k for k in curves if k not in ("raw_again",)]
+    eq = list(curves)
     if len(eq) > 1:
         ref = curves[eq[0]]
         rep["curves_equal"] = {k: curves[k] == ref for k in eq}
@@ -189,8 +202,8 @@ def targets(rep: dict) -> list[dict]:
     def add(name, value, goal, ok):
         out.append({"target": name, "value": value, "goal": goal, "met": bool(ok) if value == value else None})
 
-    r = local / lim if lim == lim and lim else float("nan")
-    add("pi2 local / raw limit", round(r, 4), ">= 0.90", r >= 0.9)
+    r = _get(thr, "local", "vs_raw_median", default=local / lim if lim == lim and lim else float("nan"))
+    add("pi2 local / raw limit (median of rounds)", round(r, 4), ">= 0.90", r >= 0.9)
     ray_r = _get(thr, "ray", "rollouts_per_s")
     add("pi2 local / Ray throughput", round(local / ray_r, 3) if ray_r == ray_r else float("nan"), ">= 1", local >= ray_r)
     lat = rep.get("latency", {})
@@ -219,12 +232,13 @@ def table(rep: dict) -> str:
     lines = [f"**{rep['task']['name']}** — {rep['task']['describe']}; W={rep['config']['workers']}, "
              f"K={rep['config']['rollouts']}, reuse={rep['config']['reuse']} "
              f"({rep['task']['rollouts_per_update']} rollouts simulated per update)", "",
-             "| mode | rollouts/s | vs limit | update ms (median) | learner tell ms |", "|---|---:|---:|---:|---:|"]
+             "| mode | rollouts/s | vs raw (median of rounds) | update ms (median) | learner tell ms |", "|---|---:|---:|---:|---:|"]
     lim = thr.get("limit_rollouts_per_s", _get(thr, "raw", "rollouts_per_s"))
-    for k in ("sim_only", "raw", "raw_again", "local", "pool", "ray"):
+    for k in ("sim_only", "raw", "local", "pool", "ray"):
         if k in thr:
             s = thr[k]
-            lines.append(f"| {k} | {s['rollouts_per_s']:.1f} | {s['rollouts_per_s'] / lim:.1%} | "
+            ratio = s.get("vs_raw_median", s["rollouts_per_s"] / lim)
+            lines.append(f"| {k} | {s['rollouts_per_s']:.1f} | {ratio:.1%} | "
                          f"{s['update_ms_median']:.3f} | {s['tell_ms_median']:.3f} |")
     lat = rep.get("latency")
     if lat:

@@ -30,6 +30,7 @@ def bench_cmd(
     json_out: Optional[Path] = typer.Option(None, "--json", help="write the full report as JSON"),
     updates: int = typer.Option(30, "--updates", help="measured updates per mode"),
     warmup: int = typer.Option(3, "--warmup", help="updates run before measuring (model build, caches)"),
+    rounds: int = typer.Option(3, "--rounds", help="interleaved repetitions of raw, local, Pool, Ray (load drift)"),
     rollouts: int = typer.Option(10, "--rollouts", help="K rollouts per update"),
     reuse: int = typer.Option(5, "--reuse", help="rollouts reused from the previous update"),
     seed: int = typer.Option(0, "--seed"),
@@ -57,8 +58,8 @@ def bench_cmd(
     task_or_fail(tiny_task)
     if workers < 1:
         fail(f"--workers must be >= 1, got {workers}")
-    if updates < 1 or warmup < 1:
-        fail("--updates and --warmup must be >= 1")
+    if updates < 1 or warmup < 1 or rounds < 1:
+        fail("--updates, --warmup and --rounds must be >= 1")
     if rollouts < 1 or not 0 <= reuse < rollouts:
         fail(f"need --rollouts >= 1 and 0 <= --reuse < --rollouts, got K={rollouts}, reuse={reuse}")
     if tiny_rollouts < 1 or tiny_updates < 2 or fake_processes < 1 or fake_sessions < 1 or fake_updates < 1 or fake_rollout_ms < 0:
@@ -70,7 +71,8 @@ def bench_cmd(
     if bad:
         fail(f"unknown section {bad[0]!r}; known: {', '.join(SECTIONS)}")
     sections = [s for s in sections if s not in dropped]
-    cfg = BenchConfig(task=task, workers=workers, updates=updates, warmup=warmup, rollouts=rollouts, reuse=reuse,
+    cfg = BenchConfig(task=task, workers=workers, updates=updates, warmup=warmup, rounds=rounds, rollouts=rollouts,
+                      reuse=reuse,
                       seed=seed, tiny_task=tiny_task, tiny_rollouts=tiny_rollouts, tiny_updates=tiny_updates,
                       fake_workers=_ints(fake_workers, "--fake-workers"), fake_processes=fake_processes,
                       fake_sessions=fake_sessions, fake_per_worker=_ints(fake_per_worker, "--fake-per-worker"),

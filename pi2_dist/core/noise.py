@@ -106,6 +106,8 @@ def batch_rngs(run_seed: int, update: int, indices) -> list[np.random.Generator]
     for name, v in (("run_seed", run_seed), ("update", update)):
         if not isinstance(v, (int, np.integer)) or v < 0:
             raise ValueError(f"{name} must be a non-negative integer, got {v!r}")
+    if len(indices) < 16:  # ~170 array operations do not pay off for a few rollouts: the reference
+        return [rollout_rng(run_seed, update, int(i)) for i in indices]
     st = seed_states(run_seed, update, indices)
     return [np.random.Generator(np.random.PCG64(_FixedSeed(st[k]))) for k in range(len(st))]
 
