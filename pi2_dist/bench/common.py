@@ -59,6 +59,7 @@ class Measurement:
     tell_s: list[float] = field(default_factory=list)  # learner's own work (opt.tell) per measured update
     costs: list[float] = field(default_factory=list)  # learning curve (all updates, for a sanity check)
     note: str = ""
+    breakdown: dict = field(default_factory=dict)  # where an update's time goes (modes that know)
 
     @property
     def rollouts_per_s(self) -> float:
@@ -79,12 +80,16 @@ class Measurement:
             "tell_fraction": round(tell / med, 5) if self.tell_s and med > 0 else float("nan"),
             "final_cost": self.costs[-1] if self.costs else float("nan"),
             "note": self.note,
+            **self.breakdown,
         }
 
 
 def merge(ms: list[Measurement]) -> Measurement:
     """One measurement of several rounds of the same mode (sums and concatenated lists)."""
     out = Measurement(ms[0].mode, note=ms[0].note, costs=list(ms[0].costs))
+    for key in ms[0].breakdown:  # medians of the rounds' medians
+        vals = [m.breakdown[key] for m in ms if m.breakdown.get(key) is not None]
+        out.breakdown[key] = round(statistics.median(vals), 3) if vals else None
     for m in ms:
         out.rollouts += m.rollouts
         out.seconds += m.seconds

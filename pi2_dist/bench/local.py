@@ -3,9 +3,12 @@ W worker processes and the learner over Zenoh on loopback, learner bookkeeping, 
 
 from __future__ import annotations
 
+import csv
 import logging
+import statistics
 import tempfile
 import time
+from collections import defaultdict
 from pathlib import Path
 
 from pi2_dist.learner.distributed import LearnerConfig
@@ -52,13 +55,32 @@ def run_local(cfg: BenchConfig, *, task_name: str | None = None, workers: int | 
             wire = holder["mon"].close() if "mon" in holder else {}
         wall = time.perf_counter() - t0
         learner, timed = holder["learner"], holder["timed"]
+        busy = worker_busy(lcfg.out / "rollouts.csv")
     m = Measurement("local", note=f"pi2 local, {W} workers x 1 thread; whole run incl. start-up {wall:.2f} s")
     for k in range(1, len(timed.ends)):
         record(m, k, max(cfg.warmup, 1), timed.rows[k], timed.ends[k] - timed.ends[k - 1], timed.times[k])
     # latency: the learner's ask → tell, without the files written after it
     m.update_s = [float(learner.extra[u]["update_s"]) for u in sorted(learner.extra) if u >= max(cfg.warmup, 1)]
     m.costs = [r.cost for r in curve]
+    first = max(cfg.warmup, 1)
+    spans = [busy[u] for u in sorted(busy) if u >= first]
+    gaps = [float(learner.extra[u]["update_s"]) - busy[u] for u in sorted(busy) if u >= first and u in learner.extra]
+    m.breakdown = {"worker_busy_ms_median": round(1e3 * statistics.median(spans), 3) if spans else None,
+                   "messaging_and_learner_ms_median": round(1e3 * statistics.median(gaps), 3) if gaps else None}
     if wire:
         wire["workers"] = W
         wire["rollouts"] = int(sum(timed.rows))
     return m, wire
+
+
+def worker_busy(path: Path) -> dict[int, float]:
+    """Per update, the longest time one worker spent executing its share (``rollouts.csv`` start/end)."""
+    per: dict[int, dict[str, list[float]]] = defaultdict(lambda: defaultdict(lambda: [float("inf"), 0.0]))
+    if not path.exists():
+        return {}
+    with open(path, newline="") as f:
+        for row in csv.DictReader(f):
+            span = per[int(row["update"])][row["worker"]]
+            span[0] = min(span[0], float(row["start"]))
+            span[1] = max(span[1], float(row["end"]))
+    return {u: max(e - s for s, e in ws.values()) for u, ws in per.items()}
