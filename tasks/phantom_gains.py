@@ -10,9 +10,10 @@ through affine-gain actuators. The gain DOFs use a stiffer transformation system
 the trajectory DOFs and the canonical system (the basis PI² uses) are the pinned ones of SPEC §2.
 
 Movement: 1.0 s from ``Q_START`` to ``Q_GOAL`` (a yaw sweep); the tip must pass the via-point
-``FK(Q_VIA)`` at ``t = 0.5 s``. Initial policy: θ = 0 for the trajectory (the DMP's smooth
-start→goal movement, which misses the via-point by ~20 cm) and constant gains at the floor,
-``K_p = 10`` (``y0 = goal = 1``).
+``FK(Q_VIA)`` at ``t = 0.5 s``. Initial policy (hand-made): the trajectory DOFs are the
+least-squares DMP fit of a joint path through ``Q_VIA`` at 0.5 s (:func:`via_target`: minimum jerk
+start→goal plus a ``sin²`` bump), the gains constant at the floor, ``K_p = 10`` (θ = 0,
+``y0 = goal = 1``). So compliant, the arm lags its reference and misses the via-point by ~4 cm.
 
 Why gains matter here: every rollout is executed with the same controls under three values of the
 joints' viscous friction (:data:`CONDITIONS`: 0.01/0.2/0.4 Nm s/rad — a cable drive's friction is
@@ -137,6 +138,16 @@ class GainScheduleCost:
                 "gain_ratio": inside / outside, "mean_gain": kp.mean(axis=(1, 2))}
 
 
+def via_target(n_steps: int = int(round(DURATION / DT)), dt: float = DT) -> np.ndarray:
+    """Hand-designed joint path ``(N,3)`` through ``Q_VIA`` at ``VIA_TIME``: the minimum-jerk
+    start→goal path plus a ``sin²`` bump that puts it on ``Q_VIA`` at mid-movement."""
+    s = (np.arange(n_steps) + 1) * dt / DURATION
+    mj = 10 * s**3 - 15 * s**4 + 6 * s**5
+    bump = np.sin(np.pi * s) ** 2
+    return (Q_START + (Q_GOAL - Q_START) * mj[:, None]
+            + (Q_VIA - 0.5 * (Q_START + Q_GOAL)) * bump[:, None])
+
+
 class PhantomGains(Task):
     name = "phantom-gains"
     description = "3-DOF Phantom arm, via-point with learned gain schedule (paper Figs. 3-4), MuJoCo"
@@ -150,6 +161,11 @@ class PhantomGains(Task):
         self._dmp = GainScheduleDMP(y0, goal, n_gain=3, n_basis=N_BASIS, duration=DURATION, dt=DT)
         self._cost = GainScheduleCost()
         self._sigma = np.array([sigma_traj] * 3 + [sigma_gain] * 3, dtype=float)
+        from .quadruped_gap import fit_theta
+
+        self._theta0 = np.zeros((6, N_BASIS))  # gain DOFs: θ = 0, constant gains
+        traj_dmp = DMP(Q_START, Q_GOAL, n_basis=N_BASIS, duration=DURATION, dt=DT)  # = DOFs 0-2
+        self._theta0[:3] = fit_theta(traj_dmp, via_target())
         self._sim = None
 
     def xml(self, condition: tuple[float, float] = CONDITIONS[0]) -> str:
@@ -174,6 +190,9 @@ class PhantomGains(Task):
     # --- policy -----------------------------------------------------------------------------
     def dmp(self) -> DMP:
         return self._dmp
+
+    def initial_theta(self) -> np.ndarray:
+        return self._theta0.copy()
 
     def sigma0(self) -> np.ndarray:
         return self._sigma.copy()

@@ -41,12 +41,15 @@ def model_xml(via_point=(0.0, 0.0, 0.0), payload: float = 0.0, friction: float =
     <geom contype="0" conaffinity="0"/>
   </default>
   <visual><global offwidth="640" offheight="480"/></visual>
+  <asset>
+    <texture name="sky" type="skybox" builtin="gradient" rgb1="0.75 0.8 0.9" rgb2="0.3 0.35 0.45" width="64" height="64"/>
+  </asset>
   <worldbody>
     <light pos="0 -0.5 1.2" dir="0 0.3 -1" directional="true"/>
     <geom name="floor" type="plane" pos="0 0 -0.25" size="1 1 0.01" rgba="0.8 0.8 0.82 1"/>
     <geom name="base" type="cylinder" pos="0 0 -0.17" size="0.08 0.08" rgba="0.25 0.25 0.25 1"/>
     <site name="via" pos="{vx} {vy} {vz}" size="0.012" rgba="0.9 0.1 0.1 0.8"/>
-    <camera name="side" pos="0.25 -0.75 0.25" xyaxes="1 0.3 0 -0.1 0.3 1"/>
+    <camera name="side" pos="0.45 -0.75 0.5" mode="targetbody" target="upper"/>
     <body name="turret" pos="0 0 0">
       <joint name="yaw" axis="0 0 1" range="-1.5 1.5"/>
       <geom type="cylinder" size="0.04 0.03" mass="0.3" rgba="0.3 0.3 0.3 1"/>

@@ -86,6 +86,7 @@ def model_xml(gap: float = 0.25, start_x: float = -0.20) -> str:
   </default>
   <visual><global offwidth="640" offheight="480"/></visual>
   <asset>
+    <texture name="sky" type="skybox" builtin="gradient" rgb1="0.75 0.8 0.9" rgb2="0.3 0.35 0.45" width="64" height="64"/>
     <texture name="grid" type="2d" builtin="checker" rgb1="0.35 0.4 0.45" rgb2="0.45 0.5 0.55" width="256" height="256"/>
     <material name="floor" texture="grid" texrepeat="8 8"/>
     <material name="pit" rgba="0.55 0.15 0.1 1"/>
@@ -98,7 +99,7 @@ def model_xml(gap: float = 0.25, start_x: float = -0.20) -> str:
     <body name="trunk" pos="{start_x} 0 {z0}">
       <freejoint name="root"/>
       <geom name="trunk" type="box" size="{hx} {hy} {hz}" mass="1.6" rgba="0.2 0.45 0.8 1"/>
-      <camera name="side" pos="0 -1.3 0.15" xyaxes="1 0 0 0 0.1 1" mode="trackcom"/>
+      <camera name="side" pos="0.1 -1.2 0.35" xyaxes="1 0 0 0 0.3 1" mode="trackcom"/>
 {corners}{legs}
     </body>
   </worldbody>

@@ -69,9 +69,11 @@ def plot_quadruped_paths(task, thetas: dict, out: Path) -> Path:
     plt = _plt()
     fig, ax = plt.subplots(figsize=(6, 3))
     gap = task.gap
-    ax.fill_between([-0.6, 0.0], -0.05, 0.0, color="0.6")
-    ax.fill_between([gap, 1.2], -0.05, 0.0, color="0.6")
-    ax.fill_between([0.0, gap], -0.05, -0.04, color="C3", alpha=0.5)
+    from .quadruped_model import PIT_DEPTH
+
+    ax.fill_between([-0.6, 0.0], -PIT_DEPTH - 0.03, 0.0, color="0.6")
+    ax.fill_between([gap, 1.2], -PIT_DEPTH - 0.03, 0.0, color="0.6")
+    ax.fill_between([0.0, gap], -PIT_DEPTH - 0.03, -PIT_DEPTH, color="C3", alpha=0.6)
     for (label, theta), style in zip(thetas.items(), ("--", "-")):
         _, sig = _noiseless_signals(task, theta)
         m = task.metrics(sig)
@@ -81,7 +83,7 @@ def plot_quadruped_paths(task, thetas: dict, out: Path) -> Path:
         for f in range(4):
             ax.plot(sig["feet_x"][0, -1, f], 0.0, "v" if style == "-" else "x", color="k", ms=5)
     ax.set_xlim(-0.6, 1.0)
-    ax.set_ylim(-0.06, 0.5)
+    ax.set_ylim(-0.3, 0.5)
     ax.set_aspect("equal")
     ax.set_xlabel("x (m)")
     ax.set_ylabel("trunk z (m)")
