@@ -24,7 +24,6 @@ def machine() -> dict:
     """What the numbers were measured on."""
     import mujoco
     import numpy
-    import zenoh
 
     cpu = platform.processor() or ""
     try:
@@ -42,8 +41,17 @@ def machine() -> dict:
     except Exception:
         ray_v = None
     return {"cpu": cpu, "cores": os.cpu_count(), "load_avg": list(os.getloadavg()), "python": platform.python_version(),
-            "numpy": numpy.__version__, "mujoco": mujoco.__version__, "zenoh": getattr(zenoh, "__version__", "?"),
+            "numpy": numpy.__version__, "mujoco": mujoco.__version__, "zenoh": _version("eclipse-zenoh"),
             "ray": ray_v, "platform": platform.platform(), "time_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
+
+
+def _version(dist: str) -> str:
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version(dist)
+    except PackageNotFoundError:
+        return "?"
 
 
 def run_bench(cfg: BenchConfig, *, say: Callable[[str], None] = print, scaling: tuple[int, ...] = ()) -> dict:
@@ -272,7 +280,8 @@ def plot(reports: list[dict], path) -> None:
     a.set_ylabel("rollouts/s")
     a.set_yscale("log")
     a.set_title("throughput (dotted: in-process limit)")
-    a.legend(fontsize=8)
+    if a.get_legend_handles_labels()[0]:
+        a.legend(fontsize=8)
     for rep in reports:
         caps = [p for p in rep.get("capacity", []) if "update_ms" in p and p.get("rollouts_per_result", 1) == 1]
         if caps:
@@ -283,7 +292,8 @@ def plot(reports: list[dict], path) -> None:
     b.set_xlabel("fake workers (Zenoh sessions)")
     b.set_ylabel("update latency, ms")
     b.set_title("learner: broadcast → last result → new θ")
-    b.legend(fontsize=8)
+    if b.get_legend_handles_labels()[0]:
+        b.legend(fontsize=8)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)

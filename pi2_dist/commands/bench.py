@@ -95,6 +95,7 @@ def bench_cmd(
 def bench_plot_cmd(
     reports: list[Path] = typer.Argument(..., help="JSON reports of pi2 bench --json"),
     out: Path = typer.Option(Path("docs/img/scaling.png"), "--out", help="PNG to write"),
+    md: Optional[Path] = typer.Option(None, "--md", help="also write the reports' tables as markdown"),
 ) -> None:
     """Draw the scaling figure (rollouts/s and update latency vs workers) from saved bench reports."""
     from pi2_dist.bench.report import plot as draw
@@ -108,6 +109,11 @@ def bench_plot_cmd(
     out.parent.mkdir(parents=True, exist_ok=True)
     draw(reps, out)
     print(f"figure written to {out}")
+    if md is not None:
+        from pi2_dist.bench.markdown import render
+
+        md.write_text(render(reps))
+        print(f"markdown written to {md}")
 
 
 def register(app: typer.Typer) -> None:
