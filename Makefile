@@ -14,8 +14,9 @@ $(STAMP): pyproject.toml
 
 install: $(STAMP)
 
+# router + 2 worker processes + learner on this machine, over Zenoh on loopback
 run: $(STAMP)
-	$(BIN)/pi2 run --task viapoint-kin-10 --updates 100 --rollouts 10 --seed 0
+	$(BIN)/pi2 local --task viapoint-10 --workers 2 --updates 100 --rollouts 10 --seed 0 --out runs/viapoint-10
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -q
