@@ -70,13 +70,29 @@ def project_noise_reference(eps: np.ndarray, g: np.ndarray, R: np.ndarray) -> np
     return (s / denom[None, :, None])[..., None] * Rinv_g[None, :, None, :]
 
 
+_SOLVED: list = []  # one entry: (g, R, R⁻¹g, g_tᵀR⁻¹g_t) of the last call (a run keeps g and R)
+
+
+def _rinv_g(g: np.ndarray, R: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``R⁻¹g_t (N,B)`` and ``g_tᵀR⁻¹g_t (N,)``, computed as before but reused while ``g`` and ``R`` stay equal."""
+    if _SOLVED:
+        g0, R0, r, denom = _SOLVED[0]
+        if g0.shape == g.shape and R0.shape == R.shape and np.array_equal(g0, g) and np.array_equal(R0, R):
+            return r, denom
+    r = np.linalg.solve(R, g.T).T  # (N,B)
+    denom = np.sum(g * r, axis=1)  # (N,)
+    r.flags.writeable = False
+    denom.flags.writeable = False
+    _SOLVED[:] = [(np.array(g), np.array(R), r, denom)]
+    return r, denom
+
+
 def project_noise(eps: np.ndarray, g: np.ndarray, R: np.ndarray) -> np.ndarray:
     """``M_t ε_{t,k,d}`` for all k, t, d without forming M: ``R⁻¹g_t (g_tᵀε)/(g_tᵀR⁻¹g_t)``.
 
     ``eps (K,N,D,B)``, ``g (N,B)`` → ``(K,N,D,B)``.
     """
-    Rinv_g = np.linalg.solve(R, g.T).T  # (N,B)
-    denom = np.sum(g * Rinv_g, axis=1)  # (N,)
+    Rinv_g, denom = _rinv_g(np.asarray(g, float), np.asarray(R, float))  # (N,B), (N,)
     s = _g_dot(eps, g)  # (K,N,D): g_tᵀ ε
     return (s / denom[None, :, None])[..., None] * Rinv_g[None, :, None, :]
 
@@ -165,8 +181,7 @@ def update(
 
 def _projection_scalars(eps: np.ndarray, g: np.ndarray, R: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """``a (K,N,D)`` and ``r = R⁻¹g (N,B)`` with ``M_t ε_{k,t,d} = a_{k,t,d} r_t``; refuses non-finite ε."""
-    r = np.linalg.solve(R, g.T).T  # (N,B)
-    denom = np.sum(g * r, axis=1)  # (N,)
+    r, denom = _rinv_g(g, R)  # (N,B), (N,)
     with np.errstate(invalid="ignore", over="ignore"):  # non-finite ε is refused just below
         s = _g_dot(eps, g)  # (K,N,D)
     if not np.all(np.isfinite(s)):
