@@ -38,6 +38,20 @@ def _wait_listening(port: int, proc, timeout: float = 10.0) -> bool:
     return False
 
 
+def _start(proc) -> None:
+    """Start a child that ignores SIGINT from its first instruction: a terminal's Ctrl-C reaches the
+    whole process group, and the parent stops its children itself (SIGTERM). An ignored SIGINT is
+    inherited through exec, and Python then never turns it into KeyboardInterrupt."""
+    if threading.current_thread() is not threading.main_thread():
+        proc.start()
+        return
+    old = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        proc.start()
+    finally:
+        signal.signal(signal.SIGINT, old)
+
+
 def start_router(ctx, log_dir: Path, *, attempts: int = 5):
     """A router process on a free loopback port; returns ``(process, endpoint)``."""
     for _ in range(attempts):
@@ -45,7 +59,7 @@ def start_router(ctx, log_dir: Path, *, attempts: int = 5):
         ep = f"tcp/127.0.0.1:{port}"
         p = ctx.Process(target=router.process_main, args=([ep], [], None, str(log_dir / "router.log")),
                         name="pi2-router", daemon=True)
-        p.start()
+        _start(p)
         if _wait_listening(port, p):
             return p, ep
         stop_processes([p])
@@ -60,7 +74,7 @@ def start_workers(ctx, n: int, endpoint: str, log_dir: Path, *, threads: int = 1
                            runs=(run_id,) if run_id else ())
         p = ctx.Process(target=worker_service.process_main, args=(cfg, str(log_dir / f"worker-{i}.log")),
                         name=f"pi2-worker-{i}", daemon=True)
-        p.start()
+        _start(p)
         procs.append(p)
     return procs
 
