@@ -59,7 +59,7 @@ def test_sweep_picks_a_point(tmp_path):
     doc = run_sweep(SweepConfig(task="viapoint-kin-2", algo="enac", alphas=(0.1, 1.0), steps=("normalized",),
                                 seeds=(100,), updates=3, out=tmp_path))
     assert len(doc["points"]) == 2 and doc["best"] in doc["points"]
-    assert (tmp_path / "sweep-viapoint-kin-2-enac.json").is_file()
+    assert (tmp_path / "sweep-viapoint-kin-2-enac-normalized.json").is_file()
 
 
 def test_cli_compare_and_plot(tmp_path):

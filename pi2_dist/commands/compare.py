@@ -126,7 +126,7 @@ def sweep(
     rollouts: int = typer.Option(10, "--rollouts", "-K", help="rollouts per update"),
     noise: str = typer.Option("rollout", "--noise", help=f"noise mode: {', '.join(NOISE_MODES)}"),
     annealing: str = typer.Option("linear", "--annealing", help=f"σ schedule: {', '.join(ANNEALING)}"),
-    out: Path = typer.Option(..., "--out", help="directory for sweep-<task>-<algo>.json"),
+    out: Path = typer.Option(..., "--out", help="directory for sweep-<task>-<algo>-<steps>.json"),
 ) -> None:
     """Grid over a baseline's learning rate; prints every point and the best."""
     from pi2_dist.core.algos.gradient import STEP_RULES

@@ -69,5 +69,5 @@ def run_sweep(cfg: SweepConfig, *, executor: Executor | None = None,
     doc = {"task": cfg.task, "algo": cfg.algo, "seeds": list(cfg.seeds), "updates": cfg.updates,
            "metric": THRESHOLD_METRIC, "points": points, "best": best}
     cfg.out.mkdir(parents=True, exist_ok=True)
-    (cfg.out / f"sweep-{cfg.task}-{cfg.algo}.json").write_text(json.dumps(doc, indent=1))
+    (cfg.out / f"sweep-{cfg.task}-{cfg.algo}-{'+'.join(cfg.steps)}.json").write_text(json.dumps(doc, indent=1))
     return doc
