@@ -74,6 +74,18 @@ def run_task(run_dir: Path) -> str | None:
     return None
 
 
+def run_updates(run_dir: Path) -> int | None:
+    """Number of updates U of the run (``config.toml`` [run] updates), if recorded."""
+    try:
+        import tomllib
+
+        doc = tomllib.loads((run_dir / "config.toml").read_text())
+        u = doc.get("run", doc).get("updates")
+        return int(u) if isinstance(u, int) else None
+    except (ImportError, OSError, ValueError, AttributeError):
+        return None
+
+
 def run_theta(run_dir: Path, task, update: int | None) -> np.ndarray:
     """θ ``(D,B)`` of the run's final policy, or of update ``update`` (see the module docstring)."""
     shape = (task.layout.n_dof, task.layout.n_basis)
@@ -90,14 +102,20 @@ def run_theta(run_dir: Path, task, update: int | None) -> np.ndarray:
         if path.is_file():
             theta = np.load(path, allow_pickle=False)
         elif (run_dir / "checkpoint.npz").is_file():
+            have = None
             with np.load(run_dir / "checkpoint.npz", allow_pickle=False) as z:
                 meta = json.loads(str(z["opt_meta"])) if "opt_meta" in z.files else {}
-                if int(meta.get("update_index", -1)) == update and "opt_theta" in z.files:
-                    theta = z["opt_theta"]
-                else:
-                    have = meta.get("update_index")
-                    fail(f"{run_dir}: no θ of update {update} (checkpoint.npz holds update {have}; "
-                         f"thetas/update_{update}.npy does not exist)")
+                if "update_index" in meta and "opt_theta" in z.files:
+                    # θ of the next update to evaluate; after the final evaluation it stays θ_U
+                    have = int(meta["update_index"])
+                    total = run_updates(run_dir)
+                    if total is not None and have > total:
+                        have = total
+                    if have == update:
+                        theta = z["opt_theta"]
+            if theta is None:
+                fail(f"{run_dir}: no θ of update {update} (checkpoint.npz holds update {have}; "
+                     f"thetas/update_{update}.npy does not exist)")
         else:
             fail(f"{run_dir}: no θ of update {update} (neither thetas/update_{update}.npy nor checkpoint.npz)")
     theta = np.asarray(theta, dtype=float)
