@@ -15,6 +15,7 @@ from pi2_dist.learner.distributed import LearnerConfig
 from pi2_dist.service.local import run_local as pi2_local
 
 from .common import BenchConfig, Measurement, TimedTell, record
+from .timeline import Timeline
 from .wire import WireMonitor
 
 
@@ -33,6 +34,7 @@ def run_local(cfg: BenchConfig, *, task_name: str | None = None, workers: int | 
     U = (cfg.updates + cfg.warmup) if updates is None else updates
     name = task_name or cfg.task
     holder: dict = {}
+    tl = Timeline()
     with tempfile.TemporaryDirectory(prefix="pi2-bench-") as tmp:
         lcfg = LearnerConfig(task=name, updates=U, rollouts=K, seed=cfg.seed, out=Path(tmp) / "run",
                              reuse=cfg.reuse if reuse is None else reuse, noise="rollout", annealing="linear",
@@ -41,6 +43,7 @@ def run_local(cfg: BenchConfig, *, task_name: str | None = None, workers: int | 
         def on_learner(learner) -> None:
             holder["learner"] = learner
             holder["timed"] = TimedTell(learner.opt)
+            tl.install(learner)
             if monitor:
                 holder["mon"] = WireMonitor(learner.cfg.connect, learner.run_id)
 
@@ -51,11 +54,13 @@ def run_local(cfg: BenchConfig, *, task_name: str | None = None, workers: int | 
         try:
             curve = pi2_local(lcfg, workers=W, threads=1, on_learner=on_learner)
         finally:
+            tl.restore()
             pi2_log.setLevel(level)
             wire = holder["mon"].close() if "mon" in holder else {}
         wall = time.perf_counter() - t0
         learner, timed = holder["learner"], holder["timed"]
         busy = worker_busy(lcfg.out / "rollouts.csv")
+        segments = tl.segments(lcfg.out / "rollouts.csv", max(cfg.warmup, 1))
     m = Measurement("local", note=f"pi2 local, {W} workers x 1 thread; whole run incl. start-up {wall:.2f} s")
     for k in range(1, len(timed.ends)):
         record(m, k, max(cfg.warmup, 1), timed.rows[k], timed.ends[k] - timed.ends[k - 1], timed.times[k])
@@ -66,7 +71,8 @@ def run_local(cfg: BenchConfig, *, task_name: str | None = None, workers: int | 
     spans = [busy[u] for u in sorted(busy) if u >= first]
     gaps = [float(learner.extra[u]["update_s"]) - busy[u] for u in sorted(busy) if u >= first and u in learner.extra]
     m.breakdown = {"worker_busy_ms_median": round(1e3 * statistics.median(spans), 3) if spans else None,
-                   "messaging_and_learner_ms_median": round(1e3 * statistics.median(gaps), 3) if gaps else None}
+                   "messaging_and_learner_ms_median": round(1e3 * statistics.median(gaps), 3) if gaps else None,
+                   **{f"seg_{k}": v for k, v in segments.items()}}
     if wire:
         wire["workers"] = W
         wire["rollouts"] = int(sum(timed.rows))

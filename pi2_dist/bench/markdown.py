@@ -6,6 +6,21 @@ from __future__ import annotations
 import math
 
 from .report import table
+from .timeline import SEGMENTS
+
+
+def segments_table(rep: dict) -> str:
+    """Median time of each step of one update of ``pi2 local`` (main task and tiny task)."""
+    cols = [(name, d) for name, d in (("this task", rep.get("throughput", {}).get("local")),
+                                      (rep["config"]["tiny_task"], rep.get("latency", {}).get("local"))) if d]
+    if not cols or not any(f"seg_{k}" in d for _, d in cols for k, _ in SEGMENTS):
+        return ""
+    lines = ["| step of one pi2 local update (median ms) | " + " | ".join(n for n, _ in cols) + " |",
+             "|---|" + "---:|" * len(cols)]
+    for k, label in SEGMENTS:
+        lines.append(f"| {label} | " + " | ".join(f"{d.get('seg_' + k, float('nan')):.3f}" for _, d in cols) + " |")
+    lines.append("| **update (job → new θ)** | " + " | ".join(f"{d['update_ms_median']:.3f}" for _, d in cols) + " |")
+    return "\n".join(lines)
 
 
 def estimate(rep: dict, *, workers: int = 1000, machines: int = 50, rollouts_per_s: float = 20.0) -> dict:
@@ -75,6 +90,9 @@ def render(reports: list[dict]) -> str:
             out += [f"pi2 local, per update (median): workers busy {thr['local']['worker_busy_ms_median']:.3f} ms, "
                     f"messaging + learner {thr['local']['messaging_and_learner_ms_median']:.3f} ms; "
                     f"per-round ratios to raw: {thr['local'].get('vs_raw_by_round')}.", ""]
+        st = segments_table(rep)
+        if st:
+            out += [st, ""]
         if rep.get("curves_equal"):
             out += [f"Learning curves equal bit for bit across modes: {rep['curves_equal']}.", ""]
         w = rep.get("wire")
