@@ -538,3 +538,26 @@ def test_corrupted_copies_of_jobs_assignments_and_results_do_not_bend_theta(flee
     assert "corrupted" in fleet.log("corrupter")
     assert_same_curve(out, KIN, 10, 8, 16, fleet.log("learner"))
     _no_double_counting(out)
+
+
+def _group_alive(pgid: int) -> bool:
+    try:
+        os.killpg(pgid, 0)
+        return True
+    except ProcessLookupError:
+        return False
+
+
+def test_pi2_local_children_exit_when_the_parent_is_killed(tmp_path):
+    out = tmp_path / "run"
+    p = subprocess.Popen([*PI2, "local", "--task", KIN, "--workers", "2", "--updates", "100000", "--rollouts", "4",
+                          "--seed", "0", "--out", str(out), "--no-progress"], start_new_session=True,
+                         stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        wait_for(lambda: updates_done(out) >= 3, 60, "a few updates")
+        p.kill()
+        p.wait(10)
+        wait_for(lambda: not _group_alive(p.pid), 15, "the router and workers to stop")
+    finally:
+        if _group_alive(p.pid):
+            os.killpg(p.pid, signal.SIGKILL)

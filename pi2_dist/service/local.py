@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import logging
 import multiprocessing as mp
+import os
 import signal
 import socket
 import threading
@@ -52,12 +53,34 @@ def _start(proc) -> None:
         signal.signal(signal.SIGINT, old)
 
 
+def _orphan_guard() -> None:
+    """In a child: SIGTERM ourselves (a clean stop) if the parent dies without stopping us."""
+    ppid = os.getppid()
+
+    def watch() -> None:
+        while os.getppid() == ppid:
+            time.sleep(0.5)
+        os.kill(os.getpid(), signal.SIGTERM)
+
+    threading.Thread(target=watch, name="pi2-orphan-guard", daemon=True).start()
+
+
+def _router_child(*args) -> None:
+    _orphan_guard()
+    router.process_main(*args)
+
+
+def _worker_child(*args) -> None:
+    _orphan_guard()
+    worker_service.process_main(*args)
+
+
 def start_router(ctx, log_dir: Path, *, attempts: int = 5):
     """A router process on a free loopback port; returns ``(process, endpoint)``."""
     for _ in range(attempts):
         port = free_port()
         ep = f"tcp/127.0.0.1:{port}"
-        p = ctx.Process(target=router.process_main, args=([ep], [], None, str(log_dir / "router.log")),
+        p = ctx.Process(target=_router_child, args=([ep], [], None, str(log_dir / "router.log")),
                         name="pi2-router", daemon=True)
         _start(p)
         if _wait_listening(port, p):
@@ -72,7 +95,7 @@ def start_workers(ctx, n: int, endpoint: str, log_dir: Path, *, threads: int = 1
     for i in range(n):
         cfg = WorkerConfig(connect=[endpoint], worker_id=f"{prefix}-{i}", threads=threads,
                            runs=(run_id,) if run_id else ())
-        p = ctx.Process(target=worker_service.process_main, args=(cfg, str(log_dir / f"worker-{i}.log")),
+        p = ctx.Process(target=_worker_child, args=(cfg, str(log_dir / f"worker-{i}.log")),
                         name=f"pi2-worker-{i}", daemon=True)
         _start(p)
         procs.append(p)
