@@ -275,8 +275,9 @@ def plot(reports: list[dict], path) -> None:
             a.plot([p["workers"] for p in pts], [p["rollouts_per_s"] for p in pts], "o-", label=rep["task"]["name"])
             lim = rep.get("throughput", {}).get("limit_rollouts_per_s")
             if lim:
-                a.axhline(lim, ls=":", color=a.lines[-1].get_color())
-    a.set_xlabel("worker processes (pi2 local, 1 thread each)")
+                a.axhline(lim, ls=":", color=a.lines[-1].get_color(), label=f"{rep['task']['name']}: in-process limit")
+    a.set_xlabel("worker processes (pi2 local, 1 thread each; 2 cores)")
+    a.xaxis.get_major_locator().set_params(integer=True)
     a.set_ylabel("rollouts/s")
     a.set_yscale("log")
     a.set_title("throughput (dotted: in-process limit)")
@@ -287,9 +288,11 @@ def plot(reports: list[dict], path) -> None:
         if caps:
             xs = [p["workers"] for p in caps]
             b.plot(xs, [p["update_ms"] for p in caps], "o-", label=f"update latency ({rep['task']['name']} run)")
-            b.plot(xs, [p["fake_rollout_ms"] for p in caps], "k:", label="fake rollout duration")
+            b.plot(xs, [p["fake_rollout_ms"] * -(-p["rollouts_per_update"] // p["workers"]) for p in caps], "k:",
+                   label="ideal: the fake rollouts of one worker")
     b.set_xscale("log")
-    b.set_xlabel("fake workers (Zenoh sessions)")
+    b.set_yscale("log")
+    b.set_xlabel("fake workers (≤ 100 Zenoh sessions)")
     b.set_ylabel("update latency, ms")
     b.set_title("learner: broadcast → last result → new θ")
     if b.get_legend_handles_labels()[0]:
