@@ -1,7 +1,8 @@
 """Learning rates of the policy-gradient baselines, chosen by the sweep in notes/compare.md
 (``pi2 sweep``; seeds 100–102, disjoint from the 10 table seeds 0–9). Each method gets its best
-setting on each arm (never tuned down). The MuJoCo arms ``viapoint-d`` use the setting swept on
-their kinematic twin ``viapoint-kin-d`` (same DMP, cost and σ; the sweep is cheap there).
+setting on each arm (never tuned down). The MuJoCo arms ``viapoint-d`` have smaller sweeps of their
+own (viapoint-2: 3 seeds, both rules; viapoint-10: 2 seeds, normalized; viapoint-50: 1 seed,
+normalized — CPU). A task without an entry falls back to its kinematic twin, then to DEFAULTS.
 """
 
 from __future__ import annotations
@@ -15,6 +16,14 @@ TUNED: dict[str, dict[str, dict]] = {
                         "enac": {"alpha": 0.4, "step": "normalized"}},
     "viapoint-kin-50": {"reinforce": {"alpha": 1e-3, "step": "plain"},
                         "enac": {"alpha": 1e-3, "step": "plain"}},
+    # MuJoCo arms: their own (smaller) sweeps — the kinematic plain rates do not transfer (eNAC at
+    # α = 3e-5 reached 1 cm on 3/10 seeds of viapoint-2 and diverged on some)
+    "viapoint-2": {"reinforce": {"alpha": 0.15, "step": "normalized"},
+                   "enac": {"alpha": 3e-6, "step": "plain"}},
+    "viapoint-10": {"reinforce": {"alpha": 0.25, "step": "normalized"},
+                    "enac": {"alpha": 0.25, "step": "normalized"}},
+    "viapoint-50": {"reinforce": {"alpha": 0.7, "step": "normalized"},
+                    "enac": {"alpha": 0.4, "step": "normalized"}},
 }
 
 #: used when a task has no sweep entry
