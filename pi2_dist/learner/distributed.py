@@ -32,6 +32,7 @@ from pi2_dist.worker.execute import rollout_params
 log = logging.getLogger("pi2.learner")
 
 ROLLOUT_COLUMNS = ["update", "index", "worker", "start", "end", "status"]
+CURVE_EVERY = 0.5  # seconds between rewrites of curve.csv during a run (the checkpoint is per update)
 
 
 @dataclass
@@ -268,16 +269,17 @@ class DistributedLearner:
     def elapsed(self) -> float:
         return self.elapsed0 + time.monotonic() - self.t_start
 
-    def _snapshot(self):
-        """Everything the checkpoint and curve.csv need, copied now (written in the background)."""
-        meta = {"run_id": self.run_id, "extra": {str(k): dict(v) for k, v in self.extra.items()},
+    def _snapshot(self, *, curve_csv: bool = True):
+        """Everything the checkpoint (and curve.csv) need, copied now (written in the background)."""
+        meta = {"run_id": self.run_id, "extra": {str(k): v for k, v in self.extra.items()},
                 "rollout_rows": self.rollout_rows, "elapsed": self.elapsed(), "rollouts_run": self.rollouts_run,
                 "dropped": self.rejects.snapshot(), "reassigned": self.sched.stats.reassigned}
         state = {k: np.array(v, copy=True) for k, v in self.opt.state().items()}
-        curve, extra, out = list(self.opt.curve), {k: dict(v) for k, v in self.extra.items()}, self.cfg.out
+        curve, extra, out = list(self.opt.curve), dict(self.extra), self.cfg.out  # rows are never mutated
 
         def write() -> None:
-            write_curve(out / "curve.csv", curve, extra)
+            if curve_csv:
+                write_curve(out / "curve.csv", curve, extra)
             checkpoint.save(out, state, meta)
 
         return write
@@ -317,6 +319,7 @@ class DistributedLearner:
         s = self.session
         decl = []
         writer = checkpoint.BackgroundWriter()
+        last_csv = 0.0
         try:
             if any(r.ok is not None for r in s.liveliness().get(keys.learner_token(self.run_id), timeout=2.0)):
                 raise RuntimeError(f"run id {self.run_id!r} already has a live learner on this network")
@@ -343,7 +346,11 @@ class DistributedLearner:
                 self.extra[row.update] = {"wall": round(self.elapsed(), 6), "update_s": round(dt, 6),
                                           "workers": len(self.sched.workers)}
                 self._write_rollouts(b.update, rows)
-                writer.submit(self._snapshot())
+                # checkpoint every update; curve.csv (O(U) to rewrite) at most every CURVE_EVERY seconds
+                csv_due = time.monotonic() - last_csv >= CURVE_EVERY or self.opt.done
+                if csv_due:
+                    last_csv = time.monotonic()
+                writer.submit(self._snapshot(curve_csv=csv_due))
                 if on_update is not None:
                     on_update(row, self)
             writer.flush()
@@ -359,6 +366,8 @@ class DistributedLearner:
             self._job_bytes = None
             try:
                 writer.close()  # the last completed update's checkpoint is on disk before we return
+                if self.opt.curve:
+                    write_curve(cfg.out / "curve.csv", self.opt.curve, self.extra)
             except Exception:
                 log.exception("writing the run directory failed")
             for d in reversed(decl):
