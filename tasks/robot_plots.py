@@ -141,7 +141,7 @@ def plot_phantom_schedules(task, theta0, theta1, out: Path, extra: list | None =
         axes[1, j].set_yscale("log")
         axes[1, j].set_ylim(8, 1200)
         axes[1, j].set_xlabel("time (s)")
-    axes[0, 0].set_ylabel("q (rad), no payload")
+    axes[0, 0].set_ylabel("q (rad), lowest friction")
     axes[1, 0].set_ylabel("K_p (Nm/rad)")
     fig.suptitle("phantom-gains: joint trajectories and gain schedules (dashed initial, solid learned)", fontsize=10)
     fig.tight_layout()
