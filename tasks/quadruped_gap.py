@@ -8,8 +8,11 @@ for 5 steps), open loop, batched with :class:`pi2_dist.worker.mjsim.Simulator`.
 The hand-made start (:func:`hand_jump`): a crouch-then-extend profile as keyframes of the hip and knee
 targets (front and hind legs separately), linearly interpolated at 10 ms; θ₀ is the least-squares fit
 of the DMP (start = goal = the standing pose) to that target trajectory (:func:`fit_theta`, exact
-because the DMP output is affine in θ). Its push was tuned down by hand until the jump *barely*
-crosses: the front legs land beyond the gap, the hind feet on the edge.
+because the DMP output is affine in θ; RMS error 0.09 rad, the 30 ms push corners are smoothed). The
+keyframe values came from a short CMA-ES search over the keyframes for a long upright jump (0.58 m);
+the push was then weakened by hand (extension at 94 % of the way from the crouch) until the jump
+*barely* crosses: the front legs land beyond the gap, the hind feet stay on the near edge (trunk
+travel 0.38 m, rearmost foot 7.5 cm short of the far edge, ``clears_gap = 0``).
 
 Costs (:class:`GapJumpCost`, from recorded signals only — a robot recording the same signals reuses
 it): per step, effort ``Σ τ²/(12 τ_max²)`` and a tilt term ``1 − z_trunk·ẑ``, and a heavy term
