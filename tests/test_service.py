@@ -150,18 +150,25 @@ def test_local_matches_inprocess(tmp_path, workers):
     assert (out / "rollouts.csv").read_text().startswith("update,index,worker,start,end,status\n")
 
 
-@pytest.mark.parametrize("algo", ["pi2-cma", "cma-es"])  # a covariance factor / explicit samples on the wire
-def test_other_algorithms_over_the_wire(tmp_path, algo):
+def test_other_algorithms_over_the_wire(tmp_path):
+    """pi2-cma sends a covariance factor, cma-es explicit samples; both runs at once, each 2 workers."""
     from pi2_dist.learner.algos import algo_names
 
-    if algo not in algo_names():
-        pytest.skip(f"{algo} is not registered")
-    out = tmp_path / "run"
-    p = subprocess.run([*PI2, "local", "--task", KIN, "--workers", "2", "--updates", "3", "--rollouts", "8",
-                        "--seed", "2", "--out", str(out), "--algo", algo, "--no-progress"], capture_output=True,
-                       text=True, timeout=90)
-    assert p.returncode == 0, p.stderr
-    assert costs(out) == reference(KIN, 3, 8, 2, algo), p.stderr
+    algos = [a for a in ("pi2-cma", "cma-es") if a in algo_names()]
+    if not algos:
+        pytest.skip("pi2-cma / cma-es are not registered")
+    procs = {a: subprocess.Popen([*PI2, "local", "--task", KIN, "--workers", "2", "--updates", "3", "--rollouts", "8",
+                                  "--seed", "2", "--out", str(tmp_path / a), "--algo", a, "--no-progress"],
+                                 stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True) for a in algos}
+    try:
+        for a, p in procs.items():
+            _, err = p.communicate(timeout=120)
+            assert p.returncode == 0, err
+            assert costs(tmp_path / a) == reference(KIN, 3, 8, 2, a), (a, err)
+    finally:
+        for p in procs.values():
+            if p.poll() is None:
+                p.kill()
 
 
 def test_local_mujoco_arm(tmp_path):
