@@ -95,6 +95,8 @@ def worker_cmd(
     run: list[str] = typer.Option([], "--run", help="serve only these run ids (default: every run)"),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="log warnings only"),
     delay: float = typer.Option(0.0, "--delay", hidden=True, help="extra seconds per assignment (tests, demos)"),
+    robot: Optional[str] = typer.Option(None, "--robot", help="run rollouts on a robot: 'sim' or MODULE:CLASS (a RobotDriver; docs/robots.md)"),
+    confirm: Optional[str] = typer.Option(None, "--confirm", help="with --robot: operator approves each rollout: tty (prompt) or key (Zenoh messages)"),
 ) -> None:
     """Serve rollouts to learners on the Zenoh network (retries until the router appears)."""
     from pi2_dist.worker.service import WorkerConfig, default_worker_id, serve
@@ -114,6 +116,21 @@ def worker_cmd(
     for t in names:
         if t not in registry.names():
             fail(f"unknown task {t!r}; known tasks: {', '.join(registry.names())}")
+    driver = None
+    if robot is not None:  # robot semantics: kind=robot, concurrency=1 (pi2_dist/robot)
+        from pi2_dist.robot.confirm import MODES
+        from pi2_dist.robot.load import DriverError, load_driver
+
+        if confirm is not None and confirm not in MODES:
+            fail(f"--confirm must be one of {', '.join(MODES)}, got {confirm!r}")
+        try:
+            driver = load_driver(robot)
+        except DriverError as e:
+            fail(str(e))
+        kind, conc, th = "robot", 1, 1
+        names = names or tuple(getattr(driver, "tasks", ()))
+    elif confirm is not None:
+        fail("--confirm needs --robot")
     cfg = WorkerConfig(connect=_endpoints(list(connect) or list(s.get("connect", [DEFAULT_CONNECT])), "--connect"),
                        worker_id=worker_id or s.get("id") or default_worker_id(), threads=th, kind=kind,
                        concurrency=conc, tasks=names, zenoh_config=zconf, runs=tuple(run or s.get("run", [])),
@@ -124,7 +141,12 @@ def worker_cmd(
         fail(str(e))
     _setup_logging(quiet=quiet)
     try:
-        serve(cfg)
+        if driver is not None:
+            from pi2_dist.robot.worker import serve_robot
+
+            serve_robot(cfg, driver, confirm)
+        else:
+            serve(cfg)
     except RuntimeError as e:
         fail(str(e))
 

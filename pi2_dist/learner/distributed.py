@@ -160,6 +160,7 @@ class DistributedLearner:
             return
         lay = self.task.layout
         if len(req.indices) * lay.n_steps * lay.n_dof * lay.n_basis > codec.MAX_ELEMENTS:
+            self.rejects.add("size", f"params request for {len(req.indices)} rollouts from {req.worker}", "params query")
             query.reply_err(b"too many rollouts in one params request")
             return
         p = rollout_params(self.task, run_seed=b.run_seed, update=b.update, theta=b.theta, sigma=b.sigma,
@@ -238,6 +239,10 @@ class DistributedLearner:
         q = np.stack([r.q for _, r in rows])
         phi = np.array([r.phi for _, r in rows])
         status = [r.status for _, r in rows]
+        for i, r in rows:  # robots: say why a rollout is left out of the update (PI2.tell drops non-ok rows)
+            if r.status in ("rejected", "aborted"):
+                log.warning("update %d rollout %d %s by %s (left out of the update): %s", b.update, i, r.status,
+                            r.worker, r.reason or "no reason given")
         names = sorted({m for _, r in rows for m in r.metrics})
         metrics = {m: np.array([r.metrics.get(m, np.nan) for _, r in rows]) for m in names}
         row = self.opt.tell(b.update, q, phi, status, metrics)

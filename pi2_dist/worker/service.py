@@ -63,9 +63,10 @@ class WorkerConfig:
 class Worker:
     """One worker: a Zenoh session, a token, two subscribers and a loop running assignments."""
 
-    def __init__(self, cfg: WorkerConfig) -> None:
+    def __init__(self, cfg: WorkerConfig, robot=None) -> None:
         cfg.validate()
         self.cfg = cfg
+        self.robot = robot  # a pi2_dist.robot.runner.RobotRunner: rollouts run on a robot (pi2 worker --robot)
         self.tasks = cfg.tasks or tuple(registry.names())
         unknown = [t for t in self.tasks if t not in registry.names()]
         if unknown:
@@ -123,17 +124,22 @@ class Worker:
         with self._lock:
             job = self._jobs.get(a.job)
         if job is None:
-            # joined mid-update (or missed the broadcast): ask the learner for its current job
+            # joined mid-update (or missed the broadcast): ask the learner for its current job. Target ALL
+            # queryables (a peer's "complete" queryable must not capture the query) and stop at the reply
+            # with the right digest (a peer that holds the query open must not make us wait for it).
             replies = self.session.get(keys.job(a.run), consolidation=zenoh.ConsolidationMode.NONE,
-                                       timeout=self.cfg.job_timeout)
+                                       target=zenoh.QueryTarget.ALL, timeout=self.cfg.job_timeout)
             for reply in replies:
                 if reply.ok is None:
                     continue
                 data = reply.ok.payload.to_bytes()
-                if codec.digest(data) != a.job:
-                    continue  # another job (or a forged one): not what this assignment names
+                if codec.digest(data) != a.job:  # another job (or a forged one): not what this assignment names
+                    self.rejects.add("mismatch", f"job reply of {len(data)} bytes is not job {a.job}", "job reply")
+                    continue
                 try:
                     self._remember(a.job, codec.decode(data, codec.Job))
+                    log.info("run %s update %d: job fetched from the learner (missed its broadcast)", a.run, a.update)
+                    break
                 except codec.CodecError as e:
                     self.rejects.add(e.reason, e.detail, "job reply")
             with self._lock:
@@ -181,6 +187,8 @@ class Worker:
             return self._decline(a, f"θ shape {job.theta.shape} does not fit task {job.task} ({lay.n_dof},{lay.n_basis})")
         if not set(a.indices) <= set(job.indices):
             return self._decline(a, "assignment indices are not rollouts of the job")
+        if self.robot is not None:  # pi2 worker --robot: pi2_dist/robot runs and reports the rollouts
+            return self.robot.handle(self, a, job, task)
         t0 = time.time()
         if self.cfg.delay > 0:
             time.sleep(self.cfg.delay)
@@ -220,6 +228,8 @@ class Worker:
                 raise RuntimeError(f"worker id {cfg.worker_id!r} is already in use on this network")
             decl.append(s.declare_subscriber(keys.ALL_JOBS, guarded("job", log)(self._on_job)))
             decl.append(s.declare_subscriber(keys.all_assign(cfg.worker_id), guarded("assign", log)(self._on_assign)))
+            if self.robot is not None:  # learners' liveliness (stop the robot if one leaves), operator keys
+                decl.extend(self.robot.attach(s, cfg.worker_id))
             decl.append(s.liveliness().declare_token(self.token_key))
             log.info("worker %s up: %s, threads=%d, concurrency=%d, %d tasks", cfg.worker_id, cfg.kind, cfg.threads,
                      cfg.concurrency, len(self.tasks))
@@ -227,6 +237,8 @@ class Worker:
                 try:
                     a = self.assignments.get(timeout=0.2)
                 except queue.Empty:
+                    if self.robot is not None:
+                        self.robot.idle()  # e.g. go home when the learner left
                     continue
                 self.handle(a)
         finally:
