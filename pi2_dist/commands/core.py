@@ -30,11 +30,12 @@ def run(
     noise: str = typer.Option("rollout", "--noise", help=f"noise mode: {', '.join(NOISE_MODES)}"),
     annealing: str = typer.Option("linear", "--annealing", help=f"σ schedule: {', '.join(ANNEALING)}"),
     threads: int = typer.Option(1, "--threads", help="simulation threads (mujoco.rollout)"),
-    out: Optional[Path] = typer.Option(None, "--out", help="write curve.csv and theta.npy here"),
+    algo: str = typer.Option("pi2", "--algo", help="updater (see `pi2 learner --help`)"),
+    out: Optional[Path] = typer.Option(None, "--out", help="write curve.csv, theta.npy and config.toml here"),
     every: int = typer.Option(10, "--every", help="print the curve every N updates"),
 ) -> None:
     """Learn a task in this process (no Zenoh) and print the learning curve."""
-    from pi2_dist.core.optimizer import PI2
+    from pi2_dist.learner.algos import algo_names, make_optimizer
     from pi2_dist.learner.inprocess import run_inprocess
     from pi2_dist.learner.rundir import write_curve
 
@@ -44,11 +45,15 @@ def run(
         fail(f"unknown noise mode {noise!r}; known: {', '.join(NOISE_MODES)}")
     if annealing not in ANNEALING:
         fail(f"unknown annealing {annealing!r}; known: {', '.join(ANNEALING)}")
+    if algo not in algo_names():
+        fail(f"unknown algorithm {algo!r}; known: {', '.join(algo_names())}")
+    if threads < 1:
+        fail(f"--threads must be >= 1, got {threads}")
     t = task_or_fail(task)
-    opt = PI2.for_task(t, n_updates=updates, n_rollouts=rollouts, n_reuse=reuse, seed=seed,
-                       noise_mode=noise, annealing=annealing)
+    opt = make_optimizer(algo, t, n_updates=updates, n_rollouts=rollouts, n_reuse=reuse, seed=seed,
+                         noise_mode=noise, annealing=annealing)
     t0 = time.perf_counter()
-    typer.echo(f"{task}: {t.describe()}; K={rollouts}, reuse={reuse}, noise={noise}, seed={seed}")
+    typer.echo(f"{task}: {t.describe()}; {algo}, K={rollouts}, reuse={reuse}, noise={noise}, seed={seed}")
     typer.echo(f"{'update':>6} {'rollouts':>8} {'cost':>12} {'via_error':>10}")
 
     def show(row):
@@ -60,11 +65,16 @@ def run(
     run_inprocess(t, opt, threads=threads, on_row=show)
     typer.echo(f"done in {time.perf_counter() - t0:.2f} s")
     if out is not None:
+        import numpy as np
+        import tomli_w
+
         out.mkdir(parents=True, exist_ok=True)
         write_curve(out / "curve.csv", opt.curve)
-        import numpy as np
-
         np.save(out / "theta.npy", opt.theta)
+        # the same [run] table as `pi2 learner` writes, so `pi2 plot` / `pi2 render` know the task
+        run_table = dict(task=task, updates=updates, rollouts=rollouts, seed=seed, out=str(out), algo=algo,
+                         reuse=reuse, noise=noise, annealing=annealing)
+        (out / "config.toml").write_text(tomli_w.dumps({"run": run_table, "inprocess": {"threads": threads}}))
 
 
 def register(app: typer.Typer) -> None:
