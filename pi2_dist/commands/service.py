@@ -65,9 +65,9 @@ def _endpoints(eps: list[str], flag: str) -> list[str]:
 
 # --- router -------------------------------------------------------------------------------------
 def router_cmd(
-    listen: list[str] = typer.Option([DEFAULT_CONNECT], "--listen", help="endpoint(s) to listen on"),
+    listen: list[str] = typer.Option([], "--listen", help=f"endpoint(s) to listen on (default {DEFAULT_CONNECT})"),
     connect: list[str] = typer.Option([], "--connect", help="other router(s) to connect to"),
-    config: Optional[Path] = typer.Option(None, "--config", help="Zenoh JSON5 config (flags override it)"),
+    config: Optional[Path] = typer.Option(None, "--config", help="Zenoh JSON5 or TOML ([router] listen/connect)"),
 ) -> None:
     """Run a Zenoh router (workers and learners connect to it)."""
     from pi2_dist.service import router
@@ -75,12 +75,15 @@ def router_cmd(
     _setup_logging()
     settings, zconf = _split_config(config)
     settings = settings.get("router", settings)
-    listen = _endpoints(list(listen), "--listen")
+    # flags, else the TOML, else the JSON5's own listen endpoints, else the default
+    listen = list(listen) or list(settings.get("listen", [])) or ([] if zconf is not None else [DEFAULT_CONNECT])
+    listen = _endpoints(listen, "--listen")
     connect = _endpoints(list(connect) or list(settings.get("connect", [])), "--connect")
+    where = ", ".join(listen) or f"the endpoints of {zconf}"
     try:
         router.serve(listen, connect=connect, config_file=zconf)
     except Exception as e:
-        fail(f"router cannot start on {', '.join(listen)}: {str(e).split(' at ')[0]}")
+        fail(f"router cannot start on {where}: {str(e).split(' at ')[0]}")
 
 
 # --- worker -------------------------------------------------------------------------------------

@@ -32,7 +32,7 @@ def serve(listen: Sequence[str], *, connect: Sequence[str] = (), config_file: Pa
     if threading.current_thread() is threading.main_thread():
         signal.signal(signal.SIGTERM, lambda *_: stop.set())
     session = open_router(listen, connect=connect, config_file=config_file)
-    log.info("router %s listening on %s%s", session.zid(), ", ".join(listen),
+    log.info("router %s listening on %s%s", session.zid(), ", ".join(listen) or f"the endpoints of {config_file}",
              f", connected to {', '.join(connect)}" if connect else "")
     try:
         while not stop.wait(0.2):
