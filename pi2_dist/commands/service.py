@@ -354,6 +354,12 @@ def local_cmd(
 
 
 def register(app: typer.Typer) -> None:
+    from pi2_dist.service.plugins import ENV, load_plugins
+
+    try:  # task modules named by $PI2_PLUGINS (inherited by spawned workers, which load them too)
+        load_plugins()
+    except Exception as e:
+        fail(f"{ENV}: cannot import {e.name if isinstance(e, ImportError) else ''} ({type(e).__name__}: {e})")
     app.command("router")(router_cmd)
     app.command("worker")(worker_cmd)
     app.command("learner")(learner_cmd)

@@ -166,13 +166,15 @@ class Scheduler:
     def assign(self, now: float) -> list[Ticket]:
         """New tickets for the pending rollouts, and backups of suspect workers' tickets for idle
         workers (possibly none)."""
-        cands = [w for w in self.workers.values() if w.caps.supports(self.task) and not w.declined]
-        free = {w.caps.worker: w.caps.concurrency - self.inflight(w.caps.worker) for w in cands}
-        cands = [w for w in cands if free[w.caps.worker] > 0]
+        eligible = [w for w in self.workers.values() if w.caps.supports(self.task) and not w.declined]
+        free = {w.caps.worker: w.caps.concurrency - self.inflight(w.caps.worker) for w in eligible}
+        cands = [w for w in eligible if free[w.caps.worker] > 0]
         if not self.pending:
             return self._backups(cands, free, now)
         fresh = [w for w in cands if self._usable(w, now)]
-        cands = fresh or cands
+        # a stalled worker in its cool-off gets work only if no usable worker exists at all: one that is
+        # merely busy (at its concurrency) frees up soon, a stalled one may never deliver
+        cands = fresh if fresh or any(self._usable(w, now) for w in eligible) else cands
         if not cands:
             return []
         cands.sort(key=lambda w: (self.inflight(w.caps.worker), w.caps.worker))

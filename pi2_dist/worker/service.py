@@ -278,6 +278,9 @@ def serve(cfg: WorkerConfig) -> int:
 def process_main(cfg: WorkerConfig, log_path: str | None = None, level: int = logging.INFO) -> None:
     """Entry point of a spawned worker process (``pi2 local``): logs to ``log_path``."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent stops us with SIGTERM
+    from pi2_dist.service.plugins import load_plugins
+
+    load_plugins()  # the task modules the parent loaded from $PI2_PLUGINS
     handlers = [logging.FileHandler(log_path)] if log_path else None
     logging.basicConfig(level=level, format="%(asctime)s %(name)s %(levelname)s %(message)s", handlers=handlers)
     serve(cfg)
