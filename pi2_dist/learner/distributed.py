@@ -239,10 +239,6 @@ class DistributedLearner:
         q = np.stack([r.q for _, r in rows])
         phi = np.array([r.phi for _, r in rows])
         status = [r.status for _, r in rows]
-        for i, r in rows:  # robots: say why a rollout is left out of the update (PI2.tell drops non-ok rows)
-            if r.status in ("rejected", "aborted"):
-                log.warning("update %d rollout %d %s by %s (left out of the update): %s", b.update, i, r.status,
-                            r.worker, r.reason or "no reason given")
         names = sorted({m for _, r in rows for m in r.metrics})
         metrics = {m: np.array([r.metrics.get(m, np.nan) for _, r in rows]) for m in names}
         row = self.opt.tell(b.update, q, phi, status, metrics)
@@ -296,21 +292,26 @@ class DistributedLearner:
     def stop(self) -> None:
         self._stop = True
 
-    def _wait_workers(self, n: int, timeout: float) -> None:
-        """Before the first update: wait (at most ``timeout`` s) until ``n`` workers have joined."""
+    def _wait_workers(self, n: int, timeout: float, check=None) -> None:
+        """Before the first update: wait (at most ``timeout`` s) until ``n`` workers have joined;
+        ``check()`` (optional) may raise to abort the wait (e.g. a local worker process died)."""
         t0 = time.monotonic()
         while len(self.sched.workers) < n and time.monotonic() - t0 < timeout:
             if self._stop:
                 raise Interrupted()
+            if check is not None:
+                check()
             try:
                 kind, obj = self.events.get(timeout=0.05)
                 self._handle(kind, obj, time.monotonic())
             except queue.Empty:
                 pass
 
-    def run(self, *, on_update=None, on_tick=None, wait_workers: int = 0, wait_timeout: float = 30.0) -> list:
+    def run(self, *, on_update=None, on_tick=None, wait_workers: int = 0, wait_timeout: float = 30.0,
+            wait_check=None) -> list:
         """Learn to completion; returns the curve. ``on_update(row, learner)`` after each update;
-        ``wait_workers``: start only when that many workers have joined (or after ``wait_timeout``)."""
+        ``wait_workers``: start only when that many workers have joined (or after ``wait_timeout``;
+        ``wait_check()`` may raise meanwhile)."""
         cfg = self.cfg
         cfg.out.mkdir(parents=True, exist_ok=True)
         self._truncate_rollouts()
@@ -336,7 +337,7 @@ class DistributedLearner:
             decl.append(s.liveliness().declare_token(keys.learner_token(self.run_id)))
             log.info("learner %s: %s, %s, U=%d K=%d seed=%d on %s", self.run_id, self.task.name, cfg.algo, cfg.updates,
                      cfg.rollouts, cfg.seed, ", ".join(cfg.connect))
-            self._wait_workers(wait_workers, wait_timeout)
+            self._wait_workers(wait_workers, wait_timeout, wait_check)
             while not self.opt.done:
                 t0 = time.monotonic()
                 b = self.opt.ask()

@@ -132,8 +132,19 @@ def run_local(cfg: LearnerConfig, *, workers: int, threads: int = 1, on_learner=
             signal.signal(signal.SIGTERM, lambda *_: learner.stop())
         log.info("local router on %s; %d workers (threads=%d each); logs in %s", ep, workers, threads, log_dir)
         procs += start_workers(ctx, workers, ep, log_dir, threads=threads, run_id=cfg.run_id)
+        workers_ = procs[1:]
+
+        def check() -> None:  # a worker that dies while starting (bad plugin, import error) is reported at once
+            for i, p in enumerate(workers_):
+                if not p.is_alive():
+                    log_file = log_dir / f"worker-{i}.log"
+                    tail = log_file.read_text().strip().splitlines()[-1:] if log_file.exists() else []
+                    raise RuntimeError(f"worker process {i} exited with code {p.exitcode} while starting"
+                                       f"{': ' + tail[0][:200] if tail else ''} (log: {log_file})")
+
         with progress.ProgressUI(cfg.updates, enabled=cfg.progress) as ui:
-            return learner.run(on_update=ui.update, on_tick=lambda: ui.tick(learner), wait_workers=workers)
+            return learner.run(on_update=ui.update, on_tick=lambda: ui.tick(learner), wait_workers=workers,
+                               wait_check=check)
     finally:
         stop_processes(procs[1:])
         stop_processes(procs[:1])
