@@ -239,6 +239,10 @@ class DistributedLearner:
         q = np.stack([r.q for _, r in rows])
         phi = np.array([r.phi for _, r in rows])
         status = [r.status for _, r in rows]
+        for i, r in rows:  # robots: say why a rollout is left out of the update (PI2.tell drops non-ok rows)
+            if r.status in ("rejected", "aborted"):
+                log.warning("update %d rollout %d %s by %s (left out of the update): %s", b.update, i, r.status,
+                            r.worker, r.reason or "no reason given")
         names = sorted({m for _, r in rows for m in r.metrics})
         metrics = {m: np.array([r.metrics.get(m, np.nan) for _, r in rows]) for m in names}
         row = self.opt.tell(b.update, q, phi, status, metrics)
