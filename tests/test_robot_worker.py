@@ -69,6 +69,16 @@ class FlakySim(SimRobot):
             raise RuntimeError("encoder fault (test)")
         return super().execute(ref, should_stop)
 
+from pi2_dist.robot.ros2 import Ros2Arm
+
+class StandinArm(Ros2Arm):
+    """The ROS 2 driver, configured for the stand-in arm of ROS2_STANDIN."""
+    command_topic = "/arm/joint_trajectory"
+    home_time = 0.4
+    tasks = ("viapoint-2",)
+    def limits(self):
+        return Limits(np.tile([-2.6, 2.6], (2, 1)), np.full(2, 20.0))
+
 class HomeSim(SimRobot):
     """Notes every time it reaches home."""
     def go_home(self, home, should_stop):
@@ -208,7 +218,8 @@ def test_the_learner_leaving_stops_the_robot_and_sends_it_home(fleet, tmp_path):
     took = time.monotonic() - t_kill
     log = fleet.log("robot-0")
     assert "the learner of run" in log and "aborted" in log and "stopped at t=" in log, log
-    assert took < 5.0
+    print(f"robot home {took:.2f} s after the learner's SIGKILL")
+    assert took < 3.0
     last = robot_notes(tmp_path)[-1]
     assert np.allclose(last["home"], last["at"], atol=2e-3)  # it is at home, at rest
     time.sleep(0.5)
@@ -342,3 +353,83 @@ def test_a_foreign_robot_style_worker_without_pi2_dist_completes_updates(fleet, 
     run_inprocess(t, opt)
     got = [r["cost"] for r in read_curve(out / "curve.csv")]
     assert np.allclose(got, [r.cost for r in opt.curve], rtol=1e-9, atol=0)
+
+
+# --- ROS 2 through Zenoh -------------------------------------------------------------------------------
+ROS2_STANDIN = r"""
+# A stand-in for a ROS 2 arm on rmw_zenoh: the MuJoCo via-point arm (2 links) behind a trajectory
+# controller, speaking the rmw_zenoh layout (graph liveliness tokens, topic keys with type hashes, CDR,
+# attachments). Not ROS 2 itself: it is what the Ros2Arm driver is tested against here.
+import sys, threading, time
+import mujoco, numpy as np, zenoh
+from pi2_dist.robot import ros2
+from tasks import planar_arm
+
+EP = sys.argv[1]
+conf = zenoh.Config()
+conf.insert_json5("mode", '"client"'); conf.insert_json5("connect/endpoints", f'["{EP}"]')
+conf.insert_json5("scouting/multicast/enabled", "false")
+s = zenoh.open(conf)
+zid = str(s.info.zid())
+H_CMD, H_ST = "RIHS01_" + "ab" * 32, "RIHS01_" + "cd" * 32
+CMD, ST, QOS = "/arm/joint_trajectory", "/joint_states", "::,10:,:,:,,"
+toks = [s.liveliness().declare_token(k) for k in (
+    f"@ros2_lv/0/{zid}/0/0/NN/%/%/arm_standin",
+    f"@ros2_lv/0/{zid}/0/10/MS/%/%/arm_standin/{ros2.mangle(CMD)}/{ros2.dds_type_name(ros2.TRAJECTORY_TYPE)}/{H_CMD}/{QOS}",
+    f"@ros2_lv/0/{zid}/0/11/MP/%/%/arm_standin/{ros2.mangle(ST)}/{ros2.dds_type_name(ros2.JOINT_STATE_TYPE)}/{H_ST}/{QOS}")]
+m = planar_arm.load(2); d = mujoco.MjData(m); h = m.opt.timestep
+lock = threading.Lock()
+plan = {"t0": time.monotonic(), "q0": d.qpos.copy(), "times": np.array([0.0]), "q": d.qpos.copy()[None]}
+
+def on_cmd(sample):
+    tr = ros2.msg("JointTrajectory").deserialize(sample.payload.to_bytes())
+    assert sample.attachment is not None
+    times = np.array([p.time_from_start.sec + 1e-9 * p.time_from_start.nanosec for p in tr.points])
+    q = np.array([list(p.positions) for p in tr.points])
+    with lock:
+        plan.update(t0=time.monotonic(), q0=d.ctrl.copy(), times=times, q=q)
+    print("trajectory", len(times), "points", flush=True)
+
+sub = s.declare_subscriber(ros2.topic_key(0, CMD, ros2.TRAJECTORY_TYPE, H_CMD), on_cmd)
+state_key = ros2.topic_key(0, ST, ros2.JOINT_STATE_TYPE, H_ST)
+JS, HD, TM = ros2.msg("JointState"), ros2.msg("Header"), ros2.msg("Time")
+print("up", flush=True)
+tick, seq = time.monotonic(), 0
+while True:
+    for _ in range(5):
+        with lock:
+            tau = time.monotonic() - plan["t0"]
+            ts, q, q0 = np.concatenate([[0.0], plan["times"]]), np.vstack([plan["q0"], plan["q"]]), None
+        d.ctrl[:] = [np.interp(tau, ts, q[:, j]) for j in range(2)]
+        mujoco.mj_step(m, d)
+    now = time.time()
+    msg = JS(HD(TM(int(now), int((now % 1) * 1e9)), ""), ["joint_1", "joint_2"], list(d.qpos), list(d.qvel), [])
+    seq += 1
+    s.put(state_key, msg.serialize(), attachment=ros2.attachment(seq, b"s" * 16))
+    tick += 5 * h
+    time.sleep(max(0.0, tick - time.monotonic()))
+"""
+
+
+def test_a_ros2_style_arm_over_rmw_zenoh_keys(fleet, tmp_path):
+    pytest.importorskip("pycdr2")
+    ep = fleet.router()
+    (tmp_path / "ros2_standin.py").write_text(ROS2_STANDIN)
+    log = open(tmp_path / "standin.log", "w")
+    fleet.procs["standin"] = subprocess.Popen([sys.executable, str(tmp_path / "ros2_standin.py"), ep], stdout=log,
+                                              stderr=subprocess.STDOUT, env={**os.environ, "PYTHONUNBUFFERED": "1"})
+    wait_for(lambda: "up" in fleet.log("standin"), 30, "the stand-in arm")
+    os.environ["PI2_ROS2_CONNECT"] = ep  # the driver joins the robot's router (here the same one)
+    try:
+        fleet.worker("robot-0", ep, "--robot", "robot_fixtures:StandinArm")
+    finally:
+        del os.environ["PI2_ROS2_CONNECT"]
+    out = tmp_path / "run"
+    learn(fleet, ep, out, updates=1, rollouts_=2, seed=8, reuse=1)
+    assert fleet.wait("learner", 90) == 0, fleet.log("learner") + fleet.log("robot-0") + fleet.log("standin")
+    rows = rollouts(out)
+    assert [r["status"] for r in rows] == ["ok"] * 4, fleet.log("robot-0")
+    assert all(r["end"] - r["start"] >= MOVE for r in rows)
+    assert fleet.log("standin").count("trajectory 50 points") == 4  # one N-point trajectory per rollout
+    curve = read_curve(out / "curve.csv")
+    assert np.isfinite([r["cost"] for r in curve]).all() and 0.2 < curve[0]["via_error"] < 0.6
