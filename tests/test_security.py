@@ -307,12 +307,6 @@ def test_secured_run_completes_with_the_same_curve(tmp_path):
 
 def test_pi2_local_secure(tmp_path):
     """``pi2 local --secure``: the whole run over TLS + user/password + ACL on loopback."""
-    import inspect
-
-    from pi2_dist.service.local import run_local
-
-    if "secure" not in inspect.signature(run_local).parameters:
-        pytest.skip("pi2 local --secure is not wired into run_local yet (hook: /work/notes/deploy.md)")
     pi2 = str(Path(sys.executable).with_name("pi2"))
     run = ["--task", "viapoint-kin-10", "--updates", "5", "--rollouts", "8", "--seed", "4"]
     p = subprocess.run([pi2, "local", "--secure", "--workers", "2", *run, "--out", str(tmp_path / "sec"),

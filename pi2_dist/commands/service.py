@@ -311,6 +311,7 @@ def local_cmd(
     deadline: Optional[float] = typer.Option(None, "--deadline", help="smallest per-assignment deadline, s (5)"),
     no_progress: bool = typer.Option(False, "--no-progress", help="log lines instead of a progress bar"),
     resume: Optional[Path] = typer.Option(None, "--resume", help="continue the run in this directory"),
+    secure: bool = typer.Option(False, "--secure", help="TLS + user/password + ACL on loopback (throwaway certificates in OUT/secure)"),
 ) -> None:
     """Router + W worker processes + learner on this machine (loopback)."""
     from pi2_dist.service.local import run_local
@@ -334,7 +335,7 @@ def local_cmd(
 
     def go():
         run_local(cfg, workers=workers, threads=threads, on_learner=lambda lr: holder.setdefault("l", lr),
-                  resume=resume is not None)
+                  resume=resume is not None, secure=secure)
 
     from pi2_dist.learner.distributed import Interrupted
 

@@ -21,6 +21,7 @@ from pi2_dist.worker.service import WorkerConfig
 from pi2_dist.worker import service as worker_service
 
 from . import progress, router
+from .secure import secure_local_configs
 from .session import free_port
 
 log = logging.getLogger("pi2.local")
@@ -75,12 +76,14 @@ def _worker_child(*args) -> None:
     worker_service.process_main(*args)
 
 
-def start_router(ctx, log_dir: Path, *, attempts: int = 5):
-    """A router process on a free loopback port; returns ``(process, endpoint)``."""
+def start_router(ctx, log_dir: Path, *, attempts: int = 5, config_file: Path | None = None):
+    """A router process on a free loopback port; returns ``(process, endpoint)``.
+    With ``config_file`` (a secured router config) the endpoint is ``tls/``."""
     for _ in range(attempts):
         port = free_port()
-        ep = f"tcp/127.0.0.1:{port}"
-        p = ctx.Process(target=_router_child, args=([ep], [], None, str(log_dir / "router.log")),
+        ep = f"{'tls' if config_file else 'tcp'}/127.0.0.1:{port}"
+        p = ctx.Process(target=_router_child,
+                        args=([ep], [], str(config_file) if config_file else None, str(log_dir / "router.log")),
                         name="pi2-router", daemon=True)
         _start(p)
         if _wait_listening(port, p):
@@ -90,11 +93,11 @@ def start_router(ctx, log_dir: Path, *, attempts: int = 5):
 
 
 def start_workers(ctx, n: int, endpoint: str, log_dir: Path, *, threads: int = 1, run_id: str = "",
-                  prefix: str = "local"):
+                  prefix: str = "local", zenoh_config: Path | None = None):
     procs = []
     for i in range(n):
         cfg = WorkerConfig(connect=[endpoint], worker_id=f"{prefix}-{i}", threads=threads,
-                           runs=(run_id,) if run_id else ())
+                           runs=(run_id,) if run_id else (), zenoh_config=zenoh_config)
         p = ctx.Process(target=_worker_child, args=(cfg, str(log_dir / f"worker-{i}.log")),
                         name=f"pi2-worker-{i}", daemon=True)
         _start(p)
@@ -114,24 +117,30 @@ def stop_processes(procs, timeout: float = 5.0) -> None:
             p.join(1.0)
 
 
-def run_local(cfg: LearnerConfig, *, workers: int, threads: int = 1, on_learner=None, resume: bool = False) -> list:
+def run_local(cfg: LearnerConfig, *, workers: int, threads: int = 1, on_learner=None, resume: bool = False,
+              secure: bool = False) -> list:
     """Run a whole learning job on this machine; returns the curve. ``cfg.connect`` is overwritten.
-    ``resume``: continue the run in ``cfg.out`` from its checkpoint."""
+    ``resume``: continue the run in ``cfg.out`` from its checkpoint. ``secure``: TLS + user/password
+    + ACL on loopback, with throwaway certificates in ``cfg.out/secure``."""
     ctx = mp.get_context("spawn")
     log_dir = cfg.out / "logs"
     log_dir.mkdir(parents=True, exist_ok=True)
     procs = []
     try:
-        rproc, ep = start_router(ctx, log_dir)
+        sec = secure_local_configs(cfg.out / "secure") if secure else None
+        rproc, ep = start_router(ctx, log_dir, config_file=sec.files["router"] if sec else None)
         procs.append(rproc)
         cfg.connect = [ep]
+        if sec is not None:
+            cfg.zenoh_config = sec.files["learner"]
         learner = prepare(cfg, resume=resume)
         if on_learner is not None:
             on_learner(learner)
         if threading.current_thread() is threading.main_thread():
             signal.signal(signal.SIGTERM, lambda *_: learner.stop())
         log.info("local router on %s; %d workers (threads=%d each); logs in %s", ep, workers, threads, log_dir)
-        procs += start_workers(ctx, workers, ep, log_dir, threads=threads, run_id=cfg.run_id)
+        procs += start_workers(ctx, workers, ep, log_dir, threads=threads, run_id=cfg.run_id,
+                               zenoh_config=sec.files["worker"] if sec else None)
         workers_ = procs[1:]
 
         def check() -> None:  # a worker that dies while starting (bad plugin, import error) is reported at once
