@@ -30,12 +30,38 @@ class UserError(Exception):
     """An error the user can fix; printed as one line (no traceback)."""
 
 
-def main() -> None:  # pragma: no cover - console entry point
+def _click_exceptions():
+    """The click exception classes typer uses (typer >= 0.24 vendors click as ``typer._click``)."""
     try:
-        app()
+        from typer._click import exceptions as cx  # type: ignore[attr-defined]
+    except ImportError:  # older typer on the real click
+        from click import exceptions as cx
+    return cx
+
+
+def main() -> None:  # pragma: no cover - console entry point
+    """Console entry point: usage errors (unknown flag, bad value) become one line, exit 2."""
+    cx = _click_exceptions()
+    try:
+        rv = app(standalone_mode=False)
     except UserError as e:
         print(f"pi2: error: {e}", file=sys.stderr)
         sys.exit(2)
+    except cx.NoArgsIsHelpError as e:  # `pi2 CMD` without its required arguments: the help text
+        print(e.ctx.get_help() if getattr(e, "ctx", None) else str(e))
+        sys.exit(0)
+    except cx.UsageError as e:
+        ctx = getattr(e, "ctx", None)
+        cmd = ctx.command_path if ctx is not None else "pi2"
+        print(f"pi2: error: {e.format_message()} (see `{cmd} --help`)", file=sys.stderr)
+        sys.exit(2)
+    except cx.ClickException as e:
+        print(f"pi2: error: {e.format_message()}", file=sys.stderr)
+        sys.exit(e.exit_code)
+    except (KeyboardInterrupt, typer.Abort):
+        print("pi2: interrupted", file=sys.stderr)
+        sys.exit(130)
+    sys.exit(rv if isinstance(rv, int) else 0)
 
 
 if __name__ == "__main__":  # pragma: no cover
