@@ -433,3 +433,53 @@ def test_a_ros2_style_arm_over_rmw_zenoh_keys(fleet, tmp_path):
     assert fleet.log("standin").count("trajectory 50 points") == 4  # one N-point trajectory per rollout
     curve = read_curve(out / "curve.csv")
     assert np.isfinite([r["cost"] for r in curve]).all() and 0.2 < curve[0]["via_error"] < 0.6
+
+
+@pytest.mark.parametrize("args, needle", [
+    (["worker", "--confirm", "tty"], "--confirm needs --robot"),
+    (["worker", "--robot", "sim", "--confirm", "maybe"], "--confirm must be one of"),
+    (["worker", "--robot", "nowhere_module:Arm"], "cannot import nowhere_module"),
+    (["worker", "--robot", "pi2_dist.robot.sim:NotThere"], "not a RobotDriver subclass"),
+    (["worker", "--robot", "justaname"], "'sim' or MODULE:CLASS"),
+])
+def test_bad_robot_flags_are_one_line_and_exit_2(tmp_path, monkeypatch, args, needle):
+    from typer.testing import CliRunner
+
+    from pi2_dist.cli import app
+
+    monkeypatch.chdir(tmp_path)
+    r = CliRunner().invoke(app, args)
+    assert r.exit_code == 2, (r.stdout, r.stderr, r.exception)
+    lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
+    assert len(lines) == 1 and lines[0].startswith("pi2: error:") and needle in lines[0], r.stderr
+
+
+def test_an_operator_confirms_on_the_terminal(fleet, tmp_path):
+    ep = fleet.router()
+    log = open(tmp_path / "robot-0.log", "w")
+    w = subprocess.Popen([sys.executable, "-m", "pi2_dist.cli", "worker", "--connect", ep, "--id", "robot-0", "--robot",
+                          "sim", "--confirm", "tty"], stdin=subprocess.PIPE, stdout=log, stderr=subprocess.STDOUT,
+                         text=True, env={**os.environ, "PYTHONUNBUFFERED": "1"})
+    fleet.procs["robot-0"] = w
+    w.stdin.write("y\nn\n\ny\n")  # go, skip, go (Enter), go
+    w.stdin.flush()
+    out = tmp_path / "run"
+    learn(fleet, ep, out, updates=1, rollouts_=2, seed=9, reuse=1)
+    assert fleet.wait("learner", 90) == 0, fleet.log("learner") + fleet.log("robot-0")
+    assert [r["status"] for r in rollouts(out)] == ["ok", "rejected", "ok", "ok"]
+    assert fleet.log("robot-0").count("[Y/n]") == 4
+
+
+def test_ctrl_c_during_a_movement_aborts_it_and_ctrl_c_while_idle_stops_the_worker(fleet, tmp_path):
+    ep = fleet.router()
+    w = fleet.worker("robot-0", ep, "--robot", "sim")
+    out = tmp_path / "run"
+    learn(fleet, ep, out, updates=1, rollouts_=2, seed=10, reuse=1)
+    wait_for(lambda: fleet.log("robot-0").count("executing rollout") >= 2, 60, "the second movement", poll=0.005)
+    w.send_signal(signal.SIGINT)
+    assert fleet.wait("learner", 90) == 0, fleet.log("learner") + fleet.log("robot-0")
+    rows = rollouts(out)
+    assert [r["status"] for r in rows] == ["ok", "aborted", "ok", "ok"], fleet.log("robot-0")
+    assert "the operator pressed Ctrl-C" in fleet.log("learner") and w.poll() is None
+    w.send_signal(signal.SIGINT)  # idle now: the worker stops
+    assert w.wait(15) == 0 and "worker robot-0 stopped" in fleet.log("robot-0")

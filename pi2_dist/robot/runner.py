@@ -152,6 +152,12 @@ class RobotRunner:
             decl += self.confirm.attach(session, worker, self.request_stop)
         return decl
 
+    @property
+    def in_rollout(self) -> bool:
+        """A rollout is in progress (homing before it, or moving)."""
+        with self._lock:
+            return self._current is not None
+
     def learner_gone(self, run: str) -> bool:
         with self._lock:
             return run in self._gone

@@ -2,8 +2,8 @@
 
 It advertises ``kind=robot, concurrency=1`` (the learner then gives it one rollout at a time, with a
 deadline sized to the movement). Signals: SIGTERM stops the worker (a movement in progress is aborted
-and the robot goes home first); Ctrl-C during a movement aborts that rollout (the robot goes home, the
-worker stays up); Ctrl-C while idle stops the worker.
+and the robot goes home first); Ctrl-C during a rollout aborts it (the robot goes home, the worker stays
+up); Ctrl-C between rollouts stops the worker (after an idle homing move has arrived).
 """
 
 from __future__ import annotations
@@ -38,11 +38,14 @@ def serve_robot(cfg: WorkerConfig, driver: RobotDriver | str, confirm: str | Non
         runner.request_stop("the worker is stopping")
 
     def on_int(signum, frame):
-        if runner.busy:
+        if runner.in_rollout:
             log.warning("Ctrl-C: aborting the movement (Ctrl-C again while idle stops the worker)")
             runner.request_stop("the operator pressed Ctrl-C")
             return
         w.stop.set()
+        if runner.busy:  # going home between rollouts: let it arrive, then stop
+            log.warning("Ctrl-C: stopping the worker once the robot is home")
+            return
         raise KeyboardInterrupt
 
     signal.signal(signal.SIGTERM, on_term)
