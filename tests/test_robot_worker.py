@@ -483,3 +483,43 @@ def test_ctrl_c_during_a_movement_aborts_it_and_ctrl_c_while_idle_stops_the_work
     assert "the operator pressed Ctrl-C" in fleet.log("learner") and w.poll() is None
     w.send_signal(signal.SIGINT)  # idle now: the worker stops
     assert w.wait(15) == 0 and "worker robot-0 stopped" in fleet.log("robot-0")
+
+
+def test_a_ticket_reissued_after_its_deadline_is_answered_without_moving_again(fleet, tmp_path):
+    """The operator answers the first rollout's confirm request only after the learner's deadline for it
+    (8 s for this movement): the learner re-issues the ticket to the same robot, which answers it from the
+    measurement it made instead of moving again (and asks the operator once)."""
+    ep = fleet.router()
+    fleet.worker("robot-0", ep, "--robot", "robot_fixtures:TightSim", "--confirm", "key")
+    conf = zenoh.Config()
+    conf.insert_json5("mode", '"client"')
+    conf.insert_json5("connect/endpoints", f'["{ep}"]')
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    asked: list[dict] = []
+    with zenoh.open(conf) as s:
+        def answer(sample):
+            req = msgpack.unpackb(sample.payload.to_bytes())
+            if req["request"] in [r["request"] for r in asked]:
+                return
+            asked.append(req)
+
+            def go():
+                if req["request"] == 1:
+                    time.sleep(9.0)
+                s.put(confirm_key("robot-0"), msgpack.packb({"v": 1, "type": "confirm", "worker": "robot-0",
+                                                             "request": req["request"], "answer": "go"}))
+            import threading
+            threading.Thread(target=go, daemon=True).start()
+
+        sub = s.declare_subscriber(pending_key("robot-0"), answer)
+        out = tmp_path / "run"
+        learn(fleet, ep, out, updates=1, rollouts_=2, seed=11, reuse=1, extra=("--deadline", "1"))
+        assert fleet.wait("learner", 120) == 0, fleet.log("learner") + fleet.log("robot-0")
+        sub.undeclare()
+    assert "missed its deadline" in fleet.log("learner")
+    assert "were already measured; answering ticket" in fleet.log("robot-0")
+    rows = rollouts(out)
+    assert sorted((r["update"], r["index"]) for r in rows) == [(0, -1), (0, 0), (0, 1), (1, -1)]
+    executed = [(n["update"], n["index"]) for n in robot_notes(tmp_path)]
+    assert len(executed) == len(set(executed)) and (0, -1) in executed  # nothing moved twice
+    assert [(a["update"], a["index"]) for a in asked].count((0, -1)) == 1

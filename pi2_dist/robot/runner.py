@@ -118,6 +118,10 @@ class RobotRunner:
         self._prepared: str | None = None
         self.busy = False  # homing or moving (Ctrl-C then aborts the movement instead of the worker)
         self.counts = {"ok": 0, "rejected": 0, "aborted": 0}
+        # rollouts already measured for the open update: a ticket the learner re-issues (its deadline passed
+        # while the robot was busy or waiting for the operator) is answered from here, never moved twice
+        self._measured: dict[tuple[str, str, int], dict[int, tuple]] = {}
+        self.reused = 0
 
     # --- events (Zenoh threads, signal handlers) --------------------------------------------------
     def request_stop(self, reason: str) -> None:
@@ -266,6 +270,33 @@ class RobotRunner:
             with self._lock:
                 self._current = None
 
+    def _run_once(self, task, job, a: codec.Assign, *, stopping) -> RobotBatch:
+        """:meth:`run` for the rollouts of ``a`` not measured yet in this update; the others come from
+        the cache (``ok`` and ``rejected`` ones only: an aborted rollout is tried again)."""
+        key = (a.run, a.epoch, a.update)
+        if key not in self._measured:
+            self._measured = {key: {}}  # a new update: forget the old one
+        seen = self._measured[key]
+        todo = [i for i in a.indices if i not in seen]
+        fresh: dict[int, tuple] = {}
+        if todo:
+            rb = self.run(task, job, todo, stopping=stopping)
+            for k, i in enumerate(todo):
+                fresh[i] = (rb.q[k], rb.phi[k], rb.status[k], rb.reason[k],
+                            {m: v[k] for m, v in rb.metrics.items()}, rb.start[k], rb.end[k])
+                if rb.status[k] != "aborted":
+                    seen[i] = fresh[i]
+        again = [i for i in a.indices if i not in fresh]
+        if again:
+            self.reused += len(again)
+            log.info("run %s update %d: rollouts %s were already measured; answering ticket %d without moving",
+                     a.run, a.update, again, a.ticket)
+        rows = [fresh[i] if i in fresh else seen[i] for i in a.indices]
+        names = sorted({m for r in rows for m in r[4]})
+        return RobotBatch(np.stack([r[0] for r in rows]), np.array([r[1] for r in rows]), [r[2] for r in rows],
+                          [r[3] for r in rows], {m: np.array([r[4].get(m, np.nan) for r in rows]) for m in names},
+                          np.array([r[5] for r in rows]), np.array([r[6] for r in rows]))
+
     def handle(self, worker, a: codec.Assign, job: codec.Job, task) -> None:
         """The worker's hook (:meth:`pi2_dist.worker.service.Worker.handle` for a robot worker): run
         the assignment's rollouts on the robot and publish one ``result`` (or a ``decline``)."""
@@ -273,7 +304,7 @@ class RobotRunner:
             self.prepare(task)
         except Exception as e:
             return worker._decline(a, f"the robot cannot run {job.task}: {type(e).__name__}: {e}")
-        rb = self.run(task, job, a.indices, stopping=worker.stop.is_set)
+        rb = self._run_once(task, job, a, stopping=worker.stop.is_set)
         msg = codec.Result(a.run, a.epoch, a.update, worker.cfg.worker_id, a.ticket, a.indices, rb.q, rb.phi,
                            tuple(rb.status), tuple(r[: codec.MAX_TEXT] for r in rb.reason), rb.metrics, rb.start, rb.end)
         put(worker.session, keys.result(a.run, worker.cfg.worker_id), codec.encode(msg))
