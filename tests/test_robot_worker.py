@@ -25,7 +25,6 @@ from pi2_dist.learner.rundir import read_curve
 from pi2_dist.robot.confirm import confirm_key, pending_key
 from pi2_dist.robot.driver import Limits, Reference, check_reference
 from pi2_dist.robot.runner import cost_of
-from pi2_dist.service.session import free_port
 
 from test_service import Fleet, wait_for
 

@@ -28,6 +28,7 @@ import os
 import threading
 import time
 from collections.abc import Callable
+
 import numpy as np
 
 from .driver import Aborted, Reference, RobotDriver, Signals
