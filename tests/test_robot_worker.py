@@ -522,3 +522,16 @@ def test_a_ticket_reissued_after_its_deadline_is_answered_without_moving_again(f
     executed = [(n["update"], n["index"]) for n in robot_notes(tmp_path)]
     assert len(executed) == len(set(executed)) and (0, -1) in executed  # nothing moved twice
     assert [(a["update"], a["index"]) for a in asked].count((0, -1)) == 1
+
+
+def test_sigterm_during_a_movement_sends_the_robot_home_before_the_worker_exits(fleet, tmp_path):
+    ep = fleet.router()
+    w = fleet.worker("robot-0", ep, "--robot", "robot_fixtures:HomeSim")
+    learn(fleet, ep, tmp_path / "run", updates=5, rollouts_=3, seed=12, reuse=1)
+    wait_for(lambda: "executing rollout" in fleet.log("robot-0"), 60, "a movement", poll=0.005)
+    w.send_signal(signal.SIGTERM)
+    assert w.wait(15) == 0, fleet.log("robot-0")
+    log = fleet.log("robot-0")
+    assert "rollout aborted (the worker is stopping)" in log and "robot home" in log and "stopped after" in log, log
+    last = robot_notes(tmp_path)[-1]
+    assert np.allclose(last["home"], last["at"], atol=2e-3)
