@@ -114,7 +114,7 @@ def test_failed_rollouts_are_left_out(algo):
 
 @pytest.mark.parametrize("algo", NEW)
 def test_learns_on_the_2_dof_arm(algo):
-    task, opt = make(algo, n_updates=30, **({"alpha": 0.5} if algo in ("reinforce", "enac") else {}))
+    task, opt = make(algo, n_updates=30, **({"alpha": 0.5, "step": "normalized"} if algo in ("reinforce", "enac") else {}))
     curve = run_inprocess(task, opt)
     assert curve[-1].cost < 0.3 * curve[0].cost
 
@@ -192,5 +192,15 @@ def test_gradient_methods_refuse_reuse_and_basis_noise():
         ALGOS["enac"].for_task(task, n_updates=3, step="adam")
     with pytest.raises(ValueError, match="n_reuse must be 0"):
         ALGOS["cma-es"].for_task(task, n_updates=3, n_reuse=2)
-    # the registry gives the no-reuse methods n_reuse = 0 whatever the shared setting
-    assert make_optimizer("enac", task, n_updates=3, n_reuse=5).n_reuse == 0
+    # the registry gives the no-reuse methods n_reuse = 0 whatever the shared setting, and the swept rate
+    opt = make_optimizer("enac", task, n_updates=3, n_reuse=5)
+    assert opt.n_reuse == 0 and (opt.alpha, opt.step) == (3e-5, "plain")
+    assert make_optimizer("enac", task, n_updates=3, alpha=0.2).alpha == 0.2
+
+
+def test_gradient_checkpoint_names_its_learning_rate():
+    task, opt = make("reinforce", n_updates=3)
+    step(task, opt)
+    _, other = make("reinforce", n_updates=3, alpha=0.3, step="normalized")
+    with pytest.raises(ValueError, match="alpha"):
+        other.load_state(opt.state())

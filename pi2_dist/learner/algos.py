@@ -22,13 +22,17 @@ ALGOS: dict[str, Callable[..., object]] = {"pi2": _pi2}
 
 def _updater(name: str) -> Callable[..., object]:
     """Factory of an updater from :mod:`pi2_dist.core.algos`. The on-policy / population methods
-    (cma-es, reinforce, enac) run without rollout reuse: ``n_reuse`` is forced to 0 for them."""
+    (cma-es, reinforce, enac) run without rollout reuse: ``n_reuse`` is forced to 0 for them. The
+    swept learning rates of :mod:`pi2_dist.learner.tuned` are the defaults (``kw`` overrides them)."""
 
     def make(task: Task, **kw):
         from pi2_dist.core import algos
+        from pi2_dist.learner.tuned import tuned_params
 
         if name in algos.NO_REUSE:
             kw["n_reuse"] = 0
+        for k, v in tuned_params(task.name, name).items():
+            kw.setdefault(k, v)
         return algos.ALGOS[name].for_task(task, **kw)
 
     return make

@@ -33,7 +33,7 @@ class GradientUpdater(Updater):
         step: ``plain`` or ``normalized`` (see the module docstring).
     """
 
-    def __init__(self, *args, alpha: float = 0.1, step: str = "normalized", **kw) -> None:
+    def __init__(self, *args, alpha: float = 0.4, step: str = "normalized", **kw) -> None:
         kw.setdefault("n_reuse", 0)
         if kw["n_reuse"] != 0:
             raise ValueError(f"{self.algo} learns on-policy: n_reuse must be 0, got {kw['n_reuse']}")
@@ -73,3 +73,8 @@ class GradientUpdater(Updater):
 
     def _extra_meta(self) -> dict:
         return {"alpha": self.alpha, "step": self.step}
+
+    def _load_extra_meta(self, meta: dict) -> None:
+        if meta and (meta.get("alpha") != self.alpha or meta.get("step") != self.step):
+            raise ValueError(f"checkpoint is for {self.algo} alpha={meta.get('alpha')} step={meta.get('step')}, "
+                             f"not alpha={self.alpha} step={self.step}")
