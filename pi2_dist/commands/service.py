@@ -7,6 +7,7 @@ checked and turned into a typed config before anything starts; user errors print
 from __future__ import annotations
 
 import logging
+import os
 import signal
 import sys
 from pathlib import Path
@@ -175,6 +176,13 @@ def _run_config(config: Optional[Path], flags: dict, *, need_out: bool = True):
         cfg = LearnerConfig.from_toml({"run": run})
     except (TypeError, ValueError) as e:
         fail(f"bad run settings: {e}")
+    for k in ("updates", "rollouts", "seed", "reuse"):  # TOML values are not checked by the flags' types
+        if type(getattr(cfg, k)) is not int:
+            fail(f"--{k} must be an integer, got {getattr(cfg, k)!r}")
+    if type(cfg.deadline) not in (int, float):
+        fail(f"--deadline must be a number of seconds, got {cfg.deadline!r}")
+    if not isinstance(cfg.connect, list) or not all(isinstance(e, str) for e in cfg.connect):
+        fail(f"connect must be an endpoint or a list of endpoints, got {cfg.connect!r}")
     if cfg.task not in registry.names():
         fail(f"unknown task {cfg.task!r}; known tasks: {', '.join(registry.names())}")
     if not isinstance(cfg.updates, int) or cfg.updates < 0:
@@ -201,9 +209,23 @@ def _run_config(config: Optional[Path], flags: dict, *, need_out: bool = True):
         except KeyError_ as e:
             fail(str(e))
     cfg.connect = _endpoints(list(cfg.connect), "--connect")
+    if cfg.zenoh_config is not None and zconf is None:  # named in a TOML: check it like --config would
+        _split_config(cfg.zenoh_config)
+    _check_out(cfg.out)
     if (cfg.out / "checkpoint.npz").exists():
         fail(f"{cfg.out} already holds a run (checkpoint.npz); continue it with --resume {cfg.out} or pick another --out")
     return cfg
+
+
+def _check_out(out: Path) -> None:
+    """The run directory must be (or be creatable as) a writable directory; checked, not created."""
+    p = Path(out)
+    if p.exists() and not p.is_dir():
+        fail(f"--out {out} exists and is not a directory")
+    while not p.exists():
+        p = p.parent
+    if not p.is_dir() or not os.access(p, os.W_OK | os.X_OK):
+        fail(f"--out {out}: cannot create a directory under {p}")
 
 
 def _resume_config(resume: Path, given: dict, out: Optional[Path]):
@@ -221,6 +243,16 @@ def _resume_config(resume: Path, given: dict, out: Optional[Path]):
             fail(f"--resume continues the run as configured; --{k.replace('_', '-')} {v} differs from its {getattr(cfg, k)}")
     if out is not None and out.resolve() != resume.resolve():
         fail("--resume writes into its own directory; drop --out")
+    if cfg.task not in registry.names():
+        fail(f"--resume {resume}: unknown task {cfg.task!r}; known tasks: {', '.join(registry.names())}")
+    try:  # before anything starts (pi2 local would start its router first): the checkpoint must load
+        from pi2_dist.learner import checkpoint
+        from pi2_dist.learner.algos import make_optimizer
+
+        state, _ = checkpoint.load(resume)
+        make_optimizer(cfg.algo, registry.make(cfg.task), **cfg.optimizer_kw()).load_state(state)
+    except Exception as e:
+        fail(f"--resume {resume}: cannot continue from checkpoint.npz: {str(e).splitlines()[0] if str(e) else type(e).__name__}")
     cfg.out = resume
     return cfg
 
@@ -264,6 +296,9 @@ def learner_cmd(
     """Learn a task with rollouts run by workers over Zenoh."""
     from pi2_dist.learner.distributed import prepare
     from pi2_dist.service import progress
+
+    if deadline is not None and deadline <= 0:
+        fail(f"--deadline must be > 0 seconds, got {deadline}")
 
     if resume is not None:
         cfg = _resume_config(resume, {"task": task, "updates": updates, "rollouts": rollouts, "seed": seed,
@@ -316,6 +351,8 @@ def local_cmd(
     """Router + W worker processes + learner on this machine (loopback)."""
     from pi2_dist.service.local import run_local
 
+    if deadline is not None and deadline <= 0:
+        fail(f"--deadline must be > 0 seconds, got {deadline}")
     if workers < 1:
         fail(f"--workers must be >= 1, got {workers}")
     if threads < 1:

@@ -33,6 +33,8 @@ from pi2_dist.worker.execute import run_rollouts
 
 log = logging.getLogger("pi2.worker")
 
+BROADCAST_GRACE = 0.1  # seconds an assignment waits for its job's broadcast before querying the learner
+
 
 def default_worker_id() -> str:
     host = re.sub(r"[^A-Za-z0-9_.-]", "-", socket.gethostname())[:40] or "host"
@@ -78,6 +80,7 @@ class Worker:
         self._jobs: OrderedDict[str, codec.Job] = OrderedDict()  # digest -> job (first copy wins)
         self._latest: dict[tuple[str, str], int] = {}  # (run, epoch) -> newest update run
         self._lock = threading.Lock()
+        self._job_arrived = threading.Condition(self._lock)
         self._built: dict[str, Task] = {}
         self.stop = threading.Event()
         self.session: zenoh.Session | None = None
@@ -104,6 +107,7 @@ class Worker:
                 self._jobs[digest] = job
                 while len(self._jobs) > 32:
                     self._jobs.popitem(last=False)
+                self._job_arrived.notify_all()
 
     def _on_assign(self, sample: zenoh.Sample) -> None:
         try:
@@ -122,6 +126,9 @@ class Worker:
     def _job_for(self, a: codec.Assign) -> codec.Job | None:
         """The job an assignment names (by digest): cached from the broadcast, or asked for."""
         with self._lock:
+            # Zenoh runs each subscriber's callback on its own thread: the job broadcast, sent before the
+            # assignment, may still be decoding on the job thread. Give it a moment before asking.
+            self._job_arrived.wait_for(lambda: a.job in self._jobs, timeout=BROADCAST_GRACE)
             job = self._jobs.get(a.job)
         if job is None:
             # joined mid-update (or missed the broadcast): ask the learner for its current job. Target ALL

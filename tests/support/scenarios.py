@@ -88,13 +88,14 @@ def worker_sigkill(tmp: Path, *, updates: int = 20, rollouts: int = 6, seed: int
         f.close()
 
 
-def worker_sigstop(tmp: Path, *, updates: int = 20, rollouts: int = 6, seed: int = 21) -> Outcome:
-    """w0 frozen past ``--deadline 1`` then resumed: its share goes to w1, its late result is dropped."""
+def worker_sigstop(tmp: Path, *, updates: int = 50, rollouts: int = 6, seed: int = 21) -> Outcome:
+    """w0 frozen past ``--deadline 1`` then resumed: its share goes to w1, its late result is dropped
+    (the run is long enough to still be going when w0 wakes up)."""
     f = Fleet(tmp)
     try:
         ep = f.router()
-        w0 = f.worker("w0", ep, "--delay", "0.03")
-        f.worker("w1", ep, "--delay", "0.03")
+        w0 = f.worker("w0", ep, "--delay", "0.1")
+        f.worker("w1", ep, "--delay", "0.1")
         f.workers_up("w0", "w1")
         out = tmp / "run"
         t0 = time.monotonic()
