@@ -68,7 +68,7 @@ def calm(tmp: Path, *, updates: int = 20, rollouts: int = 6, seed: int = 21, del
         f.close()
 
 
-def worker_sigkill(tmp: Path, *, updates: int = 20, rollouts: int = 6, seed: int = 21) -> Outcome:
+def worker_sigkill(tmp: Path, *, updates: int = 20, rollouts: int = 6, seed: int = 21, fault: bool = True) -> Outcome:
     f = Fleet(tmp)
     try:
         ep = f.router()
@@ -79,7 +79,8 @@ def worker_sigkill(tmp: Path, *, updates: int = 20, rollouts: int = 6, seed: int
         t0 = time.monotonic()
         f.learner("learner", ep, out, updates=updates, rollouts=rollouts, seed=seed)
         wait_for(lambda: updates_done(out) >= 4, 60, "4 updates")
-        w0.send_signal(signal.SIGKILL)
+        if fault:
+            w0.send_signal(signal.SIGKILL)
         o = _finish(f, "worker SIGKILLed mid-run", out, "", t0, (KIN, updates, rollouts, seed))
         m = re.search(r"worker w0 left(; (\d+) rollouts reassigned)?", o.logs["learner"])
         o.happened = (f"token vanished at once, {m.group(2) or 0} rollouts reassigned to w1" if m else "?")
@@ -88,7 +89,7 @@ def worker_sigkill(tmp: Path, *, updates: int = 20, rollouts: int = 6, seed: int
         f.close()
 
 
-def worker_sigstop(tmp: Path, *, updates: int = 50, rollouts: int = 6, seed: int = 21) -> Outcome:
+def worker_sigstop(tmp: Path, *, updates: int = 50, rollouts: int = 6, seed: int = 21, fault: bool = True) -> Outcome:
     """w0 frozen past ``--deadline 1`` then resumed: its share goes to w1, its late result is dropped
     (the run is long enough to still be going when w0 wakes up)."""
     f = Fleet(tmp)
@@ -104,24 +105,25 @@ def worker_sigstop(tmp: Path, *, updates: int = 50, rollouts: int = 6, seed: int
         # freeze it while it holds a ticket: right after an assignment reached it
         n0 = f.log("w0").count(" rollouts ")
         wait_for(lambda: f.log("w0").count(" rollouts ") > n0, 30, "w0 to finish a batch")
-        w0.send_signal(signal.SIGSTOP)
-        try:
-            wait_for(lambda: "w0 missed its deadline" in f.log("learner"), 30, "the deadline to pass")
-            time.sleep(1.0)
-        finally:
-            w0.send_signal(signal.SIGCONT)
+        if fault:
+            w0.send_signal(signal.SIGSTOP)
+            try:
+                wait_for(lambda: "w0 missed its deadline" in f.log("learner"), 30, "the deadline to pass")
+                time.sleep(1.0)
+            finally:
+                w0.send_signal(signal.SIGCONT)
         o = _finish(f, "worker frozen (SIGSTOP) past the deadline, then SIGCONT", out, "", t0,
                     (KIN, updates, rollouts, seed))
         d = o.meta.get("dropped", {})
-        o.happened = (f"deadline missed, share reassigned to w1; on resume its late result was dropped "
-                      f"(late={d.get('late', 0)}), no rollout counted twice")
+        o.happened = (f"deadline missed, its share reassigned to w1; once resumed, its results for voided tickets "
+                      f"were dropped ({d.get('late', 0)} late, {d.get('stale', 0)} stale), none counted twice")
         return o
     finally:
         f.close()
 
 
 def worker_joins_mid_update(tmp: Path, *, updates: int = 12, rollouts: int = 8, seed: int = 22,
-                            hostile: float | None = None) -> Outcome:
+                            hostile: float | None = None, fault: bool = True) -> Outcome:
     """w0 takes 2 rollouts at a time, slowly; w1 starts during an update and gets rollouts of that very
     update, fetching its job from the learner's queryable (it missed the broadcast). ``hostile``: a
     :mod:`support.hostile` peer is on the network too, holding every query that many seconds."""
@@ -137,9 +139,10 @@ def worker_joins_mid_update(tmp: Path, *, updates: int = 12, rollouts: int = 8, 
         t0 = time.monotonic()
         f.learner("learner", ep, out, updates=updates, rollouts=rollouts, seed=seed)
         wait_for(lambda: updates_done(out) >= 3, 60, "3 updates")
-        f.worker("w1", ep, "--delay", "0.15", "--concurrency", "2")
+        if fault:
+            f.worker("w1", ep, "--delay", "0.15", "--concurrency", "2")
         o = _finish(f, "worker joining mid-update", out, "", t0, (KIN, updates, rollouts, seed))
-        fetched = "job fetched from the learner" in o.logs["w1"]
+        fetched = "job fetched from the learner" in o.logs.get("w1", "")
         first = next((int(r["update"]) for r in rollout_rows(out) if r["worker"] == "w1"), None)
         o.happened = (f"w1 {'fetched the open job from the learner and ' if fetched else ''}"
                       f"ran rollouts from update {first} on")
@@ -149,7 +152,8 @@ def worker_joins_mid_update(tmp: Path, *, updates: int = 12, rollouts: int = 8, 
         f.close()
 
 
-def learner_sigkill_resume(tmp: Path, *, updates: int = 16, rollouts: int = 6, seed: int = 23) -> Outcome:
+def learner_sigkill_resume(tmp: Path, *, updates: int = 16, rollouts: int = 6, seed: int = 23,
+                           fault: bool = True) -> Outcome:
     """The learner SIGKILLed while its workers hold tickets of an update, then ``--resume``d."""
     f = Fleet(tmp)
     try:
@@ -164,6 +168,9 @@ def learner_sigkill_resume(tmp: Path, *, updates: int = 16, rollouts: int = 6, s
         n = updates_done(out)
         wait_for(lambda: updates_done(out) > n, 30, "the next update")
         time.sleep(0.05)  # the workers are now simulating the next update (0.15 s each)
+        if not fault:
+            return _finish(f, "learner SIGKILLed mid-update, then --resume", out, "nothing", t0,
+                           (KIN, updates, rollouts, seed))
         lr.send_signal(signal.SIGKILL)
         lr.wait(10)
         at = updates_done(out)
@@ -171,14 +178,15 @@ def learner_sigkill_resume(tmp: Path, *, updates: int = 16, rollouts: int = 6, s
         o = _finish(f, "learner SIGKILLed mid-update, then --resume", out, "", t0, (KIN, updates, rollouts, seed),
                     learner="resumed")
         foreign = o.meta.get("dropped", {}).get("foreign", 0)
-        o.happened = (f"killed with {at} updates on disk and an update in flight; the resumed learner redid that "
-                      f"update (new epoch: {foreign} results addressed to the dead learner dropped as foreign)")
+        o.happened = (f"killed with {at} updates on disk and the next in flight; the resumed learner (new epoch) "
+                      f"redid that update from the checkpoint"
+                      + (f", dropping {foreign} results addressed to the dead one" if foreign else ""))
         return o
     finally:
         f.close()
 
 
-def router_restart(tmp: Path, *, updates: int = 20, rollouts: int = 6, seed: int = 24) -> Outcome:
+def router_restart(tmp: Path, *, updates: int = 20, rollouts: int = 6, seed: int = 24, fault: bool = True) -> Outcome:
     f = Fleet(tmp)
     try:
         from .fleet import free_port
@@ -192,6 +200,9 @@ def router_restart(tmp: Path, *, updates: int = 20, rollouts: int = 6, seed: int
         t0 = time.monotonic()
         f.learner("learner", ep, out, updates=updates, rollouts=rollouts, seed=seed)
         wait_for(lambda: updates_done(out) >= 4, 60, "4 updates")
+        if not fault:
+            return _finish(f, "router SIGKILLed and restarted mid-run", out, "nothing", t0,
+                           (KIN, updates, rollouts, seed))
         f.procs["router"].kill()
         f.procs["router"].wait(10)
         at = updates_done(out)
@@ -206,13 +217,16 @@ def router_restart(tmp: Path, *, updates: int = 20, rollouts: int = 6, seed: int
         f.close()
 
 
-def diverging_rollouts(tmp: Path, *, updates: int = 12, rollouts: int = 8, seed: int = 1) -> Outcome:
-    """``pi2 local`` on ``diverge-kin-2``: some rollouts' state turns NaN."""
+def diverging_rollouts(tmp: Path, *, updates: int = 12, rollouts: int = 8, seed: int = 1, fault: bool = True) -> Outcome:
+    """``pi2 local`` on ``diverge-kin-2``: some rollouts' state turns NaN (``fault=False``: the same arm
+    without the blow-up, ``viapoint-kin-2``)."""
     from .fleet import PI2, env
 
-    out = tmp / "run"
+    task = "diverge-kin-2" if fault else KIN
+    out = Path(tmp) / "run"
+    Path(tmp).mkdir(parents=True, exist_ok=True)
     t0 = time.monotonic()
-    p = subprocess.run([*PI2, "local", "--task", "diverge-kin-2", "--workers", "2", "--updates", str(updates),
+    p = subprocess.run([*PI2, "local", "--task", task, "--workers", "2", "--updates", str(updates),
                         "--rollouts", str(rollouts), "--seed", str(seed), "--out", str(out), "--no-progress"],
                        capture_output=True, text=True, timeout=120, env=env(), cwd=tmp)
     wall = time.monotonic() - t0
@@ -220,24 +234,24 @@ def diverging_rollouts(tmp: Path, *, updates: int = 12, rollouts: int = 8, seed:
         raise AssertionError(p.stderr[-3000:])
     rows = rollout_rows(out)
     div = sum(r["status"] == "diverged" for r in rows)
-    o = Outcome("simulation diverges (NaN state) in some rollouts", "", audit(out, "diverge-kin-2", updates, rollouts,
-                                                                              seed), wall, {"local": p.stderr},
-                checkpoint_meta(out))
+    o = Outcome("simulation diverges (NaN state) in some rollouts", "", audit(out, task, updates, rollouts, seed), wall,
+                {"local": p.stderr}, checkpoint_meta(out))
     o.meta["diverged"] = div
     o.happened = f"{div} rollouts reported `diverged` and left out of their update; the run went on"
     return o
 
 
 def hostile_peer(tmp: Path, *, updates: int = 20, rollouts: int = 6, seed: int = 21, hold: float = 2.0,
-                 join: bool = True) -> Outcome:
+                 join: bool = True, fault: bool = True) -> Outcome:
     """:mod:`support.hostile` on the network from the start (corrupted copies of everything, garbage
     replies to every query held ``hold`` s, a fake worker that never delivers); with ``join`` a third
     worker joins mid-run and must fetch its job past the garbage replies."""
     f = Fleet(tmp)
     try:
         ep = f.router()
-        f.spawn("hostile", [sys.executable, "-m", "support.hostile", ep, "--hold", str(hold)])
-        wait_for(lambda: "up:" in f.log("hostile"), 30, "the hostile peer")
+        if fault:
+            f.spawn("hostile", [sys.executable, "-m", "support.hostile", ep, "--hold", str(hold)])
+            wait_for(lambda: "up:" in f.log("hostile"), 30, "the hostile peer")
         f.worker("w0", ep, "--delay", "0.03")
         f.worker("w1", ep, "--delay", "0.03")
         f.workers_up("w0", "w1")
@@ -248,7 +262,32 @@ def hostile_peer(tmp: Path, *, updates: int = 20, rollouts: int = 6, seed: int =
             wait_for(lambda: updates_done(out) >= 6, 60, "6 updates")
             f.worker("w2", ep, "--delay", "0.03")
         o = _finish(f, "hostile peer", out, "", t0, (KIN, updates, rollouts, seed))
-        o.happened = f"learner dropped {_dropped(o.logs['learner'])}"
+        d = o.meta.get("dropped", {})
+        reasons = ", ".join(f"{k} {v}" for k, v in sorted(d.items(), key=lambda kv: -kv[1]))
+        o.happened = (f"learner refused {sum(d.values())} messages ({reasons}); fake worker missed "
+                      f"{o.logs['learner'].count('sink-0 missed its deadline')} deadlines" if d else "nothing")
+        return o
+    finally:
+        f.close()
+
+
+def never_delivers(tmp: Path, *, updates: int = 40, rollouts: int = 6, seed: int = 15, fault: bool = True) -> Outcome:
+    """A real worker that accepts assignments and never answers (``--delay 100000``), ``--deadline 1``."""
+    f = Fleet(tmp)
+    try:
+        ep = f.router()
+        f.worker("honest", ep, "--delay", "0.05")
+        if fault:
+            f.worker("sink", ep, "--delay", "100000")
+        f.workers_up("honest", *(("sink",) if fault else ()))
+        out = tmp / "run"
+        t0 = time.monotonic()
+        f.learner("learner", ep, out, updates=updates, rollouts=rollouts, seed=seed, extra=("--deadline", "1"))
+        o = _finish(f, "worker that accepts assignments and never answers", out, "", t0,
+                    (KIN, updates, rollouts, seed))
+        log = o.logs["learner"]
+        o.happened = (f"{log.count('sink missed its deadline')} deadlines missed in the whole run, then its tickets "
+                      f"got backups on the idle honest worker ({log.count('backup of ticket')} backups)")
         return o
     finally:
         f.close()
@@ -261,6 +300,7 @@ SCENARIOS = {
     "learner_sigkill_resume": learner_sigkill_resume,
     "router_restart": router_restart,
     "diverging_rollouts": diverging_rollouts,
+    "never_delivers": never_delivers,
     "hostile_peer": hostile_peer,
 }
 
