@@ -42,7 +42,7 @@ def test_learner_sigkilled_mid_update_and_resumed(tmp_path):
 def test_worker_joining_mid_update_fetches_the_open_job(tmp_path):
     o = scenarios.worker_joins_mid_update(tmp_path)
     _ok(o)
-    assert o.meta["fetched"], o.logs["w1"]
+    assert o.meta["fetched"], {w: o.logs[w][-1500:] for w in o.meta["joined"]}
 
 
 def test_diverging_rollouts_are_left_out_and_the_run_goes_on(tmp_path):

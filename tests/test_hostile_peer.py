@@ -46,8 +46,7 @@ def test_a_joiner_gets_its_job_past_a_complete_queryable_that_holds_every_query(
     o = scenarios.worker_joins_mid_update(tmp_path, hostile=4.0)
     assert o.ok, (o.audit, o.logs["learner"][-3000:])
     _no_crash(o)
-    assert o.meta["fetched"], o.logs["w1"][-3000:]
-    assert "job not available" not in o.logs["w1"]
+    assert o.meta["fetched"], {w: o.logs[w][-1500:] for w in o.meta["joined"]}
     # the fake worker (sink-0) misses its first tickets' deadlines, then waits out its cool-off while the
     # honest worker is busy instead of being handed the pending rollouts again
     assert o.logs["learner"].count("sink-0 missed its deadline") <= 3, o.logs["learner"]

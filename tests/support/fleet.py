@@ -31,7 +31,7 @@ def env() -> dict[str, str]:
 
 
 @functools.lru_cache(maxsize=None)
-def reference(task: str, updates: int, rollouts: int, seed: int) -> tuple[tuple[float, ...], dict]:
+def reference(task: str, updates: int, rollouts: int, seed: int, reuse: int | None = None) -> tuple[tuple[float, ...], dict]:
     """In-process curve costs and, per update, the rollout indices it ran (the calm run)."""
     from pi2_dist.core import registry
     from pi2_dist.learner.algos import make_optimizer
@@ -40,7 +40,8 @@ def reference(task: str, updates: int, rollouts: int, seed: int) -> tuple[tuple[
     import support.tasks  # noqa: F401  (registers the test-only tasks in this process)
 
     t = registry.make(task)
-    opt = make_optimizer("pi2", t, n_updates=updates, n_rollouts=rollouts, n_reuse=min(5, rollouts - 1), seed=seed,
+    reuse = min(5, rollouts - 1) if reuse is None else reuse
+    opt = make_optimizer("pi2", t, n_updates=updates, n_rollouts=rollouts, n_reuse=reuse, seed=seed,
                          noise_mode="rollout", annealing="linear")
     batches = {}
     while not opt.done:
@@ -68,11 +69,11 @@ def updates_done(out: Path) -> int:
         return 0
 
 
-def audit(out: Path, task: str, updates: int, rollouts: int, seed: int) -> dict:
+def audit(out: Path, task: str, updates: int, rollouts: int, seed: int, reuse: int | None = None) -> dict:
     """What a run directory says against the calm in-process run: ``identical`` (curve costs equal bit
     for bit, NaN == NaN), ``updates_lost`` (updates missing from curve.csv), ``lost`` / ``doubled`` /
     ``extra`` rollouts (``(update, index)`` pairs of rollouts.csv against the batches run in-process)."""
-    want, batches = reference(task, updates, rollouts, seed)
+    want, batches = reference(task, updates, rollouts, seed, reuse)
     got = costs(out)
     keys = [(int(r["update"]), int(r["index"])) for r in rollout_rows(out)]
     expected = {(u, i) for u, idx in batches.items() for i in idx}

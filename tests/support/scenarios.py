@@ -124,29 +124,42 @@ def worker_sigstop(tmp: Path, *, updates: int = 50, rollouts: int = 6, seed: int
 
 def worker_joins_mid_update(tmp: Path, *, updates: int = 12, rollouts: int = 8, seed: int = 22,
                             hostile: float | None = None, fault: bool = True) -> Outcome:
-    """w0 takes 2 rollouts at a time, slowly; w1 starts during an update and gets rollouts of that very
-    update, fetching its job from the learner's queryable (it missed the broadcast). ``hostile``: a
-    :mod:`support.hostile` peer is on the network too, holding every query that many seconds."""
+    """w0 takes one rollout at a time (9 per update: ``--reuse 0``), slowly; a worker started during an
+    update gets rollouts of that very update, fetching its job from the learner's queryable (it missed
+    the broadcast). When a joiner happens to arrive between two updates it simply gets the next job's
+    broadcast; then another one joins (up to 3). ``hostile``: a :mod:`support.hostile` peer is on the
+    network too, holding every query that many seconds."""
     f = Fleet(tmp)
     try:
         ep = f.router()
         if hostile is not None:
             f.spawn("hostile", [sys.executable, "-m", "support.hostile", ep, "--hold", str(hostile), "--copies", "1"])
             wait_for(lambda: "up:" in f.log("hostile"), 30, "the hostile peer")
-        f.worker("w0", ep, "--delay", "0.15", "--concurrency", "2")
+        f.worker("w0", ep, "--delay", "0.08", "--concurrency", "1")
         f.workers_up("w0")
         out = tmp / "run"
         t0 = time.monotonic()
-        f.learner("learner", ep, out, updates=updates, rollouts=rollouts, seed=seed)
-        wait_for(lambda: updates_done(out) >= 3, 60, "3 updates")
-        if fault:
-            f.worker("w1", ep, "--delay", "0.15", "--concurrency", "2")
-        o = _finish(f, "worker joining mid-update", out, "", t0, (KIN, updates, rollouts, seed))
-        fetched = "job fetched from the learner" in o.logs.get("w1", "")
-        first = next((int(r["update"]) for r in rollout_rows(out) if r["worker"] == "w1"), None)
-        o.happened = (f"w1 {'fetched the open job from the learner and ' if fetched else ''}"
-                      f"ran rollouts from update {first} on")
-        o.meta["fetched"] = fetched
+        f.learner("learner", ep, out, updates=updates, rollouts=rollouts, seed=seed, extra=("--reuse", "0"))
+        wait_for(lambda: updates_done(out) >= 2, 60, "2 updates")
+        joined = []
+        while fault and len(joined) < 3 and f.procs["learner"].poll() is None:
+            name = f"w{len(joined) + 1}"
+            f.worker(name, ep, "--delay", "0.08", "--concurrency", "1")
+            joined.append(name)
+            try:
+                wait_for(lambda: " rollouts " in f.log(name) or f.procs["learner"].poll() is not None, 30,
+                         f"{name} to run rollouts")
+            except AssertionError:
+                break
+            if "job fetched from the learner" in f.log(name):
+                break
+        o = _finish(f, "worker joining mid-update", out, "", t0, (KIN, updates, rollouts, seed, 0))
+        fetched = [w for w in joined if "job fetched from the learner" in o.logs.get(w, "")]
+        first = next((int(r["update"]) for r in rollout_rows(out) if fetched and r["worker"] == fetched[0]), None)
+        o.happened = (f"{fetched[0]} joined during update {first}, fetched that open job from the learner and ran "
+                      f"rollouts of it" if fetched else f"joiners {joined} arrived between updates")
+        o.meta["fetched"] = bool(fetched)
+        o.meta["joined"] = joined
         return o
     finally:
         f.close()
