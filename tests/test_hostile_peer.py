@@ -81,3 +81,22 @@ def test_a_busy_honest_worker_is_preferred_to_a_stalled_one():
     s2.expire(t1.deadline + 0.01)
     (t2,) = s2.assign(t1.deadline + 0.02)
     assert t2.worker == "slow"
+
+
+def test_a_different_second_result_for_a_done_ticket_is_a_conflict_not_a_duplicate():
+    """Zenoh orders messages per publisher only: under load a peer's altered copy of a result can reach the
+    learner before the genuine one (seen once in test_service's corrupter test) and bend θ; the genuine one
+    then arrives second. Without authentication the learner cannot tell which is which, but it can tell
+    that they differ: counted as ``conflict`` (a forger is on the network), not as a harmless duplicate."""
+    s = Scheduler(TASK, 5, deadline_min=1.0)
+    s.worker_up(_caps("w"))
+    s.begin(0, (-1, 0))
+    (t,) = s.assign(0.0)
+
+    def res(q: float) -> codec.Result:
+        return codec.Result("r", "e", 0, "w", t.ticket, t.indices, np.full((2, 5), q), np.zeros(2), ("ok",) * 2,
+                            ("",) * 2, {}, np.zeros(2), np.ones(2))
+
+    assert s.accept(res(1.0), 0.1) is None
+    assert s.accept(res(1.0), 0.2) == "duplicate"
+    assert s.accept(res(1.0 - 1e6), 0.3) == "conflict"

@@ -264,7 +264,12 @@ class Scheduler:
             per = max(now - t.issued, 0.0) / len(t.indices)  # and we learn its speed
             w.est = per if w.est is None else 0.7 * w.est + 0.3 * per
         if t.state == "done":
-            return "duplicate"
+            # rollouts are pure functions of the job: a second, *different* result for a done ticket means a peer
+            # on the network publishes altered results (only authentication, service/secure.py, stops that)
+            same = tuple(r.indices) == t.indices and all(
+                self.done.get(i) is not None and np.array_equal(r.q[k], self.done[i].q)
+                and float(r.phi[k]) == self.done[i].phi for k, i in enumerate(t.indices))
+            return "duplicate" if same else "conflict"
         if t.state == "voided":
             self.stats.late += 1
             return "late"
