@@ -225,7 +225,8 @@ class PI2:
         q = np.concatenate([self._reuse_q, q_new])
         phi = np.concatenate([self._reuse_phi, phi_new])
         ok = np.concatenate([np.ones(len(self._reuse_q), bool), ok_new])
-        eps, q, phi = eps[ok], q[ok], phi[ok]
+        if not ok.all():
+            eps, q, phi = eps[ok], q[ok], phi[ok]
         theta_old = self.theta
         if len(q) == 0:
             self.skipped_updates += 1
@@ -235,8 +236,7 @@ class PI2:
         # keep the n_reuse best (total cost) and re-express their noise against the new θ
         keep = min(self.n_reuse, len(q))
         if keep:
-            Meps = pi2.project_noise(eps, self.g, self.R)
-            total = phi + q.sum(axis=1) + pi2.control_costs(theta_old, Meps, self.R).sum(axis=1)
+            total = pi2.total_costs(theta_old, eps, q, phi, self.g, self.R)  # rank-one M_t, no (K,N,D,B) temporaries
             best = np.argsort(total, kind="stable")[:keep]
             self._reuse_eps = theta_old[None, None] + eps[best] - new_theta[None, None]
             self._reuse_q, self._reuse_phi = q[best], phi[best]
