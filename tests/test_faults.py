@@ -71,4 +71,4 @@ def test_soak_two_minutes(tmp_path):
     p = subprocess.run([sys.executable, str(ROOT / "scripts" / "soak.py"), "--minutes", "2", "--updates", "200",
                         "--out", str(tmp_path)], capture_output=True, text=True, timeout=900, env=env())
     assert p.returncode == 0 and "PASS" in p.stdout, p.stdout[-3000:] + p.stderr[-3000:]
-    assert updates_done(next(tmp_path.glob("run-s*"))) == 200
+    assert updates_done(next(tmp_path.glob("run-s*"))) == 201  # curve rows of θ_0 … θ_200
