@@ -484,8 +484,14 @@ def test_a_worker_that_never_delivers_costs_one_deadline_not_one_per_update(flee
 
 
 CORRUPTER = r'''
-"""Republishes a valid but altered copy of every job, assignment and result it sees (θ shifted,
-indices rotated, costs changed): none of them may change the learning curve."""
+"""Republishes a valid but altered copy of every job, assignment and result it sees: jobs with θ
+shifted (assignments name their job by digest), assignments with indices rotated (results must match
+their ticket), results re-addressed to another ticket, another learner incarnation or rotated indices.
+None of them may change the learning curve, whatever order they arrive in. (A result copy that keeps
+ticket and indices and only changes the costs is a consistent forgery: if it beats the genuine result
+the learner cannot tell them apart and counts the second as a 'conflict'. Only authentication —
+`pi2 local --secure`, deploy/ — keeps such a peer off the network; tests/test_hostile_peer.py has the
+'conflict' case.)"""
 import sys, time
 import msgpack, numpy as np, zenoh
 
@@ -513,6 +519,15 @@ def on(sample):
             m["indices"] = m["indices"][1:] + m["indices"][:1]
         elif m["type"] == "result":
             m["q"] = bend(m["q"], -1e6)
+            how = seen % 3
+            if how == 0:
+                m["ticket"] = m["ticket"] + 1000
+            elif how == 1:
+                m["epoch"] = "f" * len(m["epoch"])
+            elif len(m["indices"]) > 1:
+                m["indices"] = m["indices"][1:] + m["indices"][:1]
+            else:
+                m["ticket"] = m["ticket"] + 1000
         else:
             return
         seen += 1
