@@ -272,8 +272,16 @@ def _learn(learner, run_fn) -> None:
     except RuntimeError as e:
         fail(str(e))
     c = learner.opt.curve
-    typer.echo(f"{learner.cfg.task}: cost {c[0].cost:.6g} -> {c[-1].cost:.6g} after {len(c) - 1} updates "
+    typer.echo(f"{learner.cfg.task}: cost {c[0].cost:.6g} -> {c[-1].cost:.6g}{_via(c)} after {len(c) - 1} updates "
                f"in {learner.elapsed():.2f} s; run directory {learner.cfg.out}")
+
+
+def _via(curve) -> str:
+    """`` (via-point error 41.1 cm -> 0.04 cm)`` for tasks that report one, else empty."""
+    a, b = curve[0].metrics.get("via_error"), curve[-1].metrics.get("via_error")
+    if a is None or b is None:
+        return ""
+    return f" (via-point error {100 * a:.3g} cm -> {100 * b:.3g} cm)"
 
 
 def learner_cmd(
@@ -387,7 +395,7 @@ def local_cmd(
     lr = holder.get("l")
     if lr is not None:
         c = lr.opt.curve
-        typer.echo(f"{cfg.task}: cost {c[0].cost:.6g} -> {c[-1].cost:.6g} after {len(c) - 1} updates in "
+        typer.echo(f"{cfg.task}: cost {c[0].cost:.6g} -> {c[-1].cost:.6g}{_via(c)} after {len(c) - 1} updates in "
                    f"{lr.elapsed():.2f} s with {workers} workers; run directory {cfg.out}")
 
 
