@@ -8,7 +8,6 @@ from __future__ import annotations
 import functools
 import os
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -21,6 +20,7 @@ from pi2_dist.learner.algos import make_optimizer
 from pi2_dist.learner.inprocess import run_inprocess
 from pi2_dist.learner.rundir import read_curve
 from pi2_dist.service.session import free_port
+from support.fleet import Fleet, updates_done, wait_for
 
 PI2 = [sys.executable, "-m", "pi2_dist.cli"]
 KIN = "viapoint-kin-2"
@@ -43,80 +43,6 @@ def costs(out: Path) -> tuple[float, ...]:
 def rollout_workers(out: Path) -> list[str]:
     lines = (out / "rollouts.csv").read_text().splitlines()[1:]
     return [ln.split(",")[2] for ln in lines]
-
-
-def updates_done(out: Path) -> int:
-    try:
-        return max(0, len((out / "curve.csv").read_text().splitlines()) - 1)
-    except FileNotFoundError:
-        return 0
-
-
-def wait_for(pred, timeout: float, what: str, poll: float = 0.02):
-    t0 = time.monotonic()
-    while time.monotonic() - t0 < timeout:
-        v = pred()
-        if v:
-            return v
-        time.sleep(poll)
-    raise AssertionError(f"timed out after {timeout} s waiting for {what}")
-
-
-class Fleet:
-    """Processes of one test; every one of them is killed at the end, whatever happened."""
-
-    def __init__(self, tmp: Path) -> None:
-        self.tmp = tmp
-        self.procs: dict[str, subprocess.Popen] = {}
-
-    def start(self, name: str, *args: str) -> subprocess.Popen:
-        log = open(self.tmp / f"{name}.log", "w")
-        p = subprocess.Popen([*PI2, *args], stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
-                             env={**os.environ, "PYTHONUNBUFFERED": "1"})
-        self.procs[name] = p
-        return p
-
-    def log(self, name: str) -> str:
-        return (self.tmp / f"{name}.log").read_text()
-
-    def router(self, name: str = "router", *, connect: str | None = None, port: int | None = None) -> str:
-        port = port or free_port()
-        ep = f"tcp/127.0.0.1:{port}"
-        self.start(name, "router", "--listen", ep, *(["--connect", connect] if connect else []))
-        wait_for(lambda: _listening(port), 15, f"router {name} on {ep}")
-        return ep
-
-    def worker(self, name: str, ep: str, *extra: str) -> subprocess.Popen:
-        return self.start(name, "worker", "--connect", ep, "--id", name, *extra)
-
-    def learner(self, name: str, ep: str, out: Path, *, task: str = KIN, updates: int = 6, rollouts: int = 6,
-                seed: int = 1, extra: tuple[str, ...] = ()) -> subprocess.Popen:
-        return self.start(name, "learner", "--connect", ep, "--task", task, "--updates", str(updates), "--rollouts",
-                          str(rollouts), "--seed", str(seed), "--out", str(out), "--no-progress", *extra)
-
-    def wait(self, name: str, timeout: float = 60) -> int:
-        try:
-            return self.procs[name].wait(timeout)
-        except subprocess.TimeoutExpired:
-            raise AssertionError(f"{name} did not finish in {timeout} s; log:\n{self.log(name)[-3000:]}") from None
-
-    def close(self) -> None:
-        for p in self.procs.values():
-            if p.poll() is None:
-                p.kill()
-        for p in self.procs.values():
-            try:
-                p.wait(10)
-            except subprocess.TimeoutExpired:
-                pass
-
-
-def _listening(port: int) -> bool:
-    try:
-        with socket.create_connection(("127.0.0.1", port), timeout=0.2):
-            return True
-    except OSError:
-        return False
 
 
 @pytest.fixture
@@ -486,7 +412,7 @@ def test_a_worker_that_never_delivers_costs_one_deadline_not_one_per_update(flee
 CORRUPTER = r'''
 """Republishes a valid but altered copy of every job, assignment and result it sees: jobs with θ
 shifted (assignments name their job by digest), assignments with indices rotated (results must match
-their ticket), results re-addressed to another ticket, another learner incarnation or rotated indices.
+their ticket), results re-addressed to another ticket or another learner incarnation.
 None of them may change the learning curve, whatever order they arrive in. (A result copy that keeps
 ticket and indices and only changes the costs is a consistent forgery: if it beats the genuine result
 the learner cannot tell them apart and counts the second as a 'conflict'. Only authentication —
@@ -518,16 +444,13 @@ def on(sample):
         elif m["type"] == "assign":
             m["indices"] = m["indices"][1:] + m["indices"][:1]
         elif m["type"] == "result":
+            # (not rotated indices: rotating the result of a rotated 2-rollout assignment would restore
+            # the genuine order — a consistent forgery, which only authentication stops)
             m["q"] = bend(m["q"], -1e6)
-            how = seen % 3
-            if how == 0:
+            if seen % 2:
                 m["ticket"] = m["ticket"] + 1000
-            elif how == 1:
-                m["epoch"] = "f" * len(m["epoch"])
-            elif len(m["indices"]) > 1:
-                m["indices"] = m["indices"][1:] + m["indices"][:1]
             else:
-                m["ticket"] = m["ticket"] + 1000
+                m["epoch"] = "f" * len(m["epoch"])
         else:
             return
         seen += 1

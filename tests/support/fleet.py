@@ -139,10 +139,11 @@ class Fleet:
         except FileNotFoundError:
             return ""
 
-    def router(self, name: str = "router", *, port: int | None = None) -> str:
+    def router(self, name: str = "router", *, connect: str | None = None, port: int | None = None) -> str:
+        """A router on a free loopback port (``connect``: another router to join); returns its endpoint."""
         port = port or free_port()
         ep = f"tcp/127.0.0.1:{port}"
-        self.start(name, "router", "--listen", ep)
+        self.start(name, "router", "--listen", ep, *(["--connect", connect] if connect else []))
         wait_for(lambda: listening(port), 20, f"router {name} on {ep}")
         return ep
 
