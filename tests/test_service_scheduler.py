@@ -165,3 +165,38 @@ def test_a_stalled_worker_is_tried_again_after_a_cool_off():
     s.begin(1, tuple(range(-1, 10)))
     later = s.workers["a"].retry_at + 0.01
     assert {t.worker for t in s.assign(later)} == {"a", "b"}
+
+
+def test_max_share_keeps_a_worker_below_its_share_while_another_could_take_the_rollouts():
+    """K = 11, max_share 0.5: the fast worker holds at most 6 while the one-at-a-time worker keeps coming
+    back idle; once that one is gone, the cap yields (nobody else could take them)."""
+    s = Scheduler(TASK, N, deadline_min=1.0, max_share=0.5)
+    s.worker_up(caps("fast"))
+    s.worker_up(caps("slow", 1))
+    s.begin(0, tuple(range(-1, 10)))
+    now, held = 0.0, []
+    while s.pending:
+        for t in s.assign(now):
+            now += 0.01
+            held.append(s.inflight("fast") + sum(r.worker == "fast" for r in s.done.values()))
+            assert s.accept(res(t), now) is None
+    assert s.complete and max(held) == 6  # ceil(0.5 × 11)
+    assert sum(r.worker == "slow" for r in s.done.values()) == 5
+    # alone, the fast worker takes everything
+    s2 = Scheduler(TASK, N, deadline_min=1.0, max_share=0.5)
+    s2.worker_up(caps("fast"))
+    s2.begin(0, tuple(range(-1, 10)))
+    (t,) = s2.assign(0.0)
+    assert len(t.indices) == 11
+
+
+def test_a_revoked_rollout_goes_back_to_the_pool_and_known_rows_start_done():
+    s = sched(caps("a"), caps("b"))
+    ta, tb = s.assign(0.0)
+    assert s.accept(res(ta), 0.1) is None and s.accept(res(tb), 0.1) is None
+    assert s.revoke(ta.indices) == len(ta.indices) and s.pending == set(ta.indices) and not s.complete
+    again = s.assign(0.2)
+    assert sorted(i for t in again for i in t.indices) == sorted(ta.indices)
+    known = dict(s.done)
+    s.begin(1, tuple(range(-1, 10)), known)
+    assert s.pending == set(range(-1, 10)) - known.keys() and set(s.done) == set(known)

@@ -118,7 +118,8 @@ def run_capacity(cfg: BenchConfig, n_workers: int, *, updates: int | None = None
                 procs.append(pr)
             lcfg = dist.LearnerConfig(task=cfg.tiny_task, updates=U + 1, rollouts=n_workers * per_worker, seed=cfg.seed,
                                       out=Path(tmp) / "run", reuse=0, connect=[ep], progress=False, run_id=run_id,
-                                      deadline=60.0)
+                                      deadline=60.0, verify=0.0, probation=0, max_share=1.0)
+            # (the fake workers answer with made-up costs: checks would quarantine every one of them)
             learner = dist.prepare(lcfg)
             timed = TimedTell(learner.opt)
             probe = _Probe(learner)

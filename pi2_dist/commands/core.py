@@ -62,7 +62,12 @@ def run(
             via_s = f"{via * 100:8.2f}cm" if via is not None else ""
             typer.echo(f"{row.update:>6} {row.rollouts:>8} {row.cost:>12.5g} {via_s:>10}")
 
-    run_inprocess(t, opt, threads=threads, on_row=show)
+    from pi2_dist.learner.distributed import PoisonedUpdate
+
+    try:
+        run_inprocess(t, opt, threads=threads, on_row=show)
+    except PoisonedUpdate as e:
+        fail(str(e))
     typer.echo(f"done in {time.perf_counter() - t0:.2f} s")
     if out is not None:
         import numpy as np

@@ -273,7 +273,39 @@ def _learn(learner, run_fn) -> None:
         fail(str(e))
     c = learner.opt.curve
     typer.echo(f"{learner.cfg.task}: cost {c[0].cost:.6g} -> {c[-1].cost:.6g}{_via(c)} after {len(c) - 1} updates "
-               f"in {learner.elapsed():.2f} s; run directory {learner.cfg.out}")
+               f"in {learner.elapsed():.2f} s{_trust_note(learner)}; run directory {learner.cfg.out}")
+
+
+def _trust_settings(cfg, verify: Optional[str], probation: Optional[int], max_share: Optional[float],
+                    verify_seed: Optional[int] = None) -> None:
+    """``--verify``, ``--probation``, ``--max-share`` (they change who runs what, never the curve: a
+    resumed run may set them anew)."""
+    from pi2_dist.learner.verify import parse_rate
+
+    if verify is not None:
+        try:
+            cfg.verify = parse_rate(verify)
+        except ValueError as e:
+            fail(str(e))
+    if probation is not None:
+        if probation < 0:
+            fail(f"--probation must be >= 0 rollouts, got {probation}")
+        cfg.probation = probation
+    if max_share is not None:
+        if not 0.0 < max_share <= 1.0:
+            fail(f"--max-share must be in (0, 1], got {max_share}")
+        cfg.max_share = max_share
+    if verify_seed is not None:
+        cfg.verify_seed = verify_seed
+
+
+def _trust_note(learner) -> str:
+    """``, quarantined w2 (1 rollback)`` when a worker was caught, else empty."""
+    out = learner.verifier.quarantined_workers()
+    if not out:
+        return ""
+    rb = learner.rollbacks
+    return f", quarantined {', '.join(sorted(out))}" + (f" ({rb} rollback{'s' if rb != 1 else ''})" if rb else "")
 
 
 def _via(curve) -> str:
@@ -300,6 +332,10 @@ def learner_cmd(
     run_id: Optional[str] = typer.Option(None, "--run-id", help="run id on the network (default generated)"),
     deadline: Optional[float] = typer.Option(None, "--deadline", help="smallest per-assignment deadline, s (5)"),
     no_progress: bool = typer.Option(False, "--no-progress", help="log lines instead of a progress bar"),
+    verify: Optional[str] = typer.Option(None, "--verify", help="chance a trusted worker's rollout is recomputed and compared: RATE in [0,1], all or off (default 0.05; docs/protocol.md)"),
+    probation: Optional[int] = typer.Option(None, "--probation", help="rollouts of a new worker all checked before it is trusted (default 10)"),
+    max_share: Optional[float] = typer.Option(None, "--max-share", help="most of an update's rollouts one worker holds while another could take them (default 0.5)"),
+    verify_seed: Optional[int] = typer.Option(None, "--verify-seed", hidden=True, help="seed of the check sampling (tests; default secret)"),
 ) -> None:
     """Learn a task with rollouts run by workers over Zenoh."""
     from pi2_dist.learner.distributed import prepare
@@ -324,6 +360,7 @@ def learner_cmd(
                                    "seed": seed, "out": str(out) if out else None, "algo": algo, "reuse": reuse,
                                    "noise": noise, "annealing": annealing, "run_id": run_id, "deadline": deadline})
     cfg.progress = not no_progress
+    _trust_settings(cfg, verify, probation, max_share, verify_seed)
     _setup_logging()
     try:
         learner = prepare(cfg, resume=resume is not None)
@@ -356,6 +393,10 @@ def local_cmd(
     resume: Optional[Path] = typer.Option(None, "--resume", help="continue the run in this directory"),
     secure: bool = typer.Option(False, "--secure", help="TLS + user/password + ACL on loopback (throwaway certificates in OUT/secure)"),
     restarts: int = typer.Option(5, "--restarts", help="worker processes that die mid-run are restarted up to this many times (0: never)"),
+    verify: Optional[str] = typer.Option(None, "--verify", help="chance a trusted worker's rollout is recomputed and compared: RATE in [0,1], all or off (default 0.05; docs/protocol.md)"),
+    probation: Optional[int] = typer.Option(None, "--probation", help="rollouts of a new worker all checked before it is trusted (default 10)"),
+    max_share: Optional[float] = typer.Option(None, "--max-share", help="most of an update's rollouts one worker holds while another could take them (default 0.5)"),
+    verify_seed: Optional[int] = typer.Option(None, "--verify-seed", hidden=True, help="seed of the check sampling (tests; default secret)"),
 ) -> None:
     """Router + W worker processes + learner on this machine (loopback)."""
     from pi2_dist.service.local import run_local
@@ -378,6 +419,7 @@ def local_cmd(
                                    "out": str(out) if out else None, "algo": algo, "reuse": reuse, "noise": noise,
                                    "annealing": annealing, "deadline": deadline})
     cfg.progress = not no_progress
+    _trust_settings(cfg, verify, probation, max_share, verify_seed)
     _setup_logging()
     holder = {}
 
@@ -399,7 +441,7 @@ def local_cmd(
     if lr is not None:
         c = lr.opt.curve
         typer.echo(f"{cfg.task}: cost {c[0].cost:.6g} -> {c[-1].cost:.6g}{_via(c)} after {len(c) - 1} updates in "
-                   f"{lr.elapsed():.2f} s with {workers} workers; run directory {cfg.out}")
+                   f"{lr.elapsed():.2f} s with {workers} workers{_trust_note(lr)}; run directory {cfg.out}")
 
 
 def register(app: typer.Typer) -> None:

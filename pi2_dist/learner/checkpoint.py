@@ -16,8 +16,23 @@ _log = logging.getLogger("pi2.learner")
 _OPT = "opt_"
 
 
+class NonFiniteState(ValueError):
+    """An optimizer state holding NaN or ±inf: never written, never resumed from."""
+
+
+def nonfinite(opt_state: dict[str, np.ndarray]) -> str:
+    """The names of the state's float arrays that hold a non-finite value, as text ('' if none)."""
+    bad = [k for k, v in opt_state.items()
+           if isinstance(v, np.ndarray) and v.dtype.kind == "f" and not np.all(np.isfinite(v))]
+    return ", ".join(bad)
+
+
 def save(run_dir: Path, opt_state: dict[str, np.ndarray], learner_meta: dict) -> Path:
-    """Write ``run_dir/checkpoint.npz`` atomically; returns its path."""
+    """Write ``run_dir/checkpoint.npz`` atomically; returns its path. A state with a non-finite
+    array is refused (:class:`NonFiniteState`): the checkpoint on disk stays the last good one."""
+    bad = nonfinite({k: np.asarray(v) for k, v in opt_state.items()})
+    if bad:
+        raise NonFiniteState(f"not saving a checkpoint whose {bad} is not finite")
     path = Path(run_dir) / CHECKPOINT
     tmp = path.with_name(path.name + ".tmp")
     arrays = {_OPT + k: np.asarray(v) for k, v in opt_state.items()}
@@ -34,6 +49,10 @@ def load(run_dir: Path) -> tuple[dict[str, np.ndarray], dict]:
     with np.load(path, allow_pickle=False) as z:
         opt_state = {k[len(_OPT):]: z[k] for k in z.files if k.startswith(_OPT)}
         meta = json.loads(str(z["learner_meta"])) if "learner_meta" in z.files else {}
+    bad = nonfinite(opt_state)
+    if bad:
+        raise NonFiniteState(f"{path}: its {bad} is not finite (written before such states were refused); "
+                             "it cannot be resumed — start the run again")
     return opt_state, meta
 
 

@@ -2,20 +2,32 @@
 
 Per update: ``opt.ask()`` → one job broadcast (θ, σ, seeds) → rollout indices assigned to the live
 workers (:mod:`pi2_dist.service.scheduler`) → results gathered, reassigning the share of any worker
-that dies or misses its deadline → ``opt.tell()`` with rows in batch order → curve, rollouts and a
-checkpoint written. Zenoh callbacks only decode, validate and queue events; this thread does the work.
-The learner is generic over any optimizer with ask/tell/done/curve/state/load_state.
+that dies or misses its deadline, and checked by recomputation (:mod:`pi2_dist.learner.verify`)
+→ ``opt.tell()`` with rows in batch order → curve, rollouts and a checkpoint written. Zenoh callbacks
+only decode, validate and queue events (bounded queues; results of non-members and floods are refused
+before decoding); this thread does the work. The learner is generic over any optimizer with
+ask/tell/done/curve/state/load_state.
+
+Trust: a worker found lying is quarantined for the run. What it delivered in earlier updates without
+being checked is void: the learner restores the optimizer's state from before the first such update
+(replaying the recorded, applied updates before it from the run's starting state — exact, since
+``tell`` is deterministic) and runs the rest again; so the curve is the one an honest fleet gives.
+A θ that is not finite after an update is never applied nor checkpointed: the run stops naming it.
 """
 
 from __future__ import annotations
 
 import csv
+import dataclasses
+import hashlib
 import logging
+import math
 import os
 import queue
 import secrets
+import threading
 import time
-from collections import deque
+from collections import Counter, deque
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -26,10 +38,12 @@ from pi2_dist.core.noise import EVAL_INDEX
 from pi2_dist.core.task import Task
 from pi2_dist.learner import checkpoint
 from pi2_dist.learner.rundir import write_curve
+from pi2_dist.learner.verify import PROBATION, RATE, Check, Verifier, same_rows
 from pi2_dist.service import codec, keys
-from pi2_dist.service.scheduler import Scheduler
+from pi2_dist.service.keys import printable
+from pi2_dist.service.scheduler import Row, Scheduler
 from pi2_dist.service.session import BLOCK, guarded, make_config, open_session
-from pi2_dist.worker.execute import rollout_params
+from pi2_dist.worker.execute import report_rollouts, rollout_params
 
 log = logging.getLogger("pi2.learner")
 
@@ -37,6 +51,18 @@ ROLLOUT_COLUMNS = ["update", "index", "worker", "start", "end", "status"]
 WAVE_MAX = 16  # at most this many first-wave tickets travel inside the job (else one assign message each)
 CHECKPOINT_EVERY = 0.5  # seconds between checkpoint writes (each holds the newest update; at most this much
 # learning is redone after a crash; a Ctrl-C or the end of the run writes the newest one at once)
+EVENTS_MAX = 8192  # queued results and declines (Zenoh callbacks never block: beyond it they are refused)
+CONTROL_MAX = 65536  # queued liveliness events
+PARAMS_MAX = 64  # queued params queries (beyond it a query is answered "busy" at once)
+MAX_WORKERS = 1024  # members the learner keeps (a never-delivering one makes room for a newcomer)
+CONCURRENCY_CAP = 1024  # advertised concurrency is read as at most this
+RESULT_RATE = 50.0  # results per second a member may send beyond one per ticket it was given
+RESULT_BURST = 64.0
+JOIN_LOG = 32  # joins logged one by one; after that, every 100th
+
+
+class PoisonedUpdate(RuntimeError):
+    """An update produced a θ or σ that is not finite: the run stops without applying or saving it."""
 
 
 @dataclass
@@ -57,6 +83,11 @@ class LearnerConfig:
     deadline: float = 5.0  # smallest per-ticket deadline, seconds
     zenoh_config: Path | None = None
     progress: bool = True
+    verify: float = RATE  # chance that a trusted worker's rollout is recomputed and compared (1: all)
+    probation: int = PROBATION  # rollouts of a new worker all checked before it is trusted
+    verify_seed: int | None = None  # seed of the check sampling (None: secret, drawn per learner)
+    max_share: float = 0.5  # of an update's rollouts one worker may hold while another could take them
+    max_workers: int = MAX_WORKERS
 
     def optimizer_kw(self) -> dict:
         return dict(n_updates=self.updates, n_rollouts=self.rollouts, n_reuse=self.reuse, seed=self.seed,
@@ -68,6 +99,7 @@ class LearnerConfig:
         if self.zenoh_config is not None:
             d["zenoh_config"] = str(self.zenoh_config)
         d.pop("progress", None)
+        d.pop("verify_seed", None)  # the sampling stays secret; a resumed learner draws a new one
         return {"run": d}
 
     @classmethod
@@ -99,9 +131,25 @@ class DistributedLearner:
         self.run_id = keys.check_name("run id", cfg.run_id)
         self.epoch = secrets.token_hex(8)  # this learner incarnation; results of an older one are foreign
         self.sched = Scheduler(task.name, task.layout.n_steps, deadline_min=cfg.deadline,
-                               robot_time=2.0 * task.layout.duration + 1.0)
+                               robot_time=2.0 * task.layout.duration + 1.0, max_share=cfg.max_share)
         self.rejects = codec.Rejects(log)
-        self.events: queue.Queue = queue.Queue()
+        self.events: queue.Queue = queue.Queue(maxsize=EVENTS_MAX)  # results, declines
+        self.control: queue.Queue = queue.Queue(maxsize=CONTROL_MAX)  # liveliness
+        self.param_queries: queue.Queue = queue.Queue(maxsize=PARAMS_MAX)
+        self.verifier = Verifier(cfg.verify, cfg.probation, cfg.verify_seed)
+        self.checks: dict[int, Check] = {}  # checks given to a worker, by their ticket
+        self.waiting: list[Check] = []  # checks not yet given to anyone
+        self.verified: dict[int, bool] = {}  # accepted rollouts of the open update -> confirmed
+        self.history: list[_Applied] = []  # the updates applied since this learner started
+        self._base_state: dict | None = None  # the optimizer's state when this learner started
+        self._good_state: dict | None = None  # its state before the newest tell (restored if that is poisoned)
+        self._rollback_to: int | None = None
+        self._known: _Applied | None = None  # the applied update to run again after a rollback
+        self._tokens: dict[str, str] = {}  # member -> the liveliness key it joined with
+        self._members: frozenset[str] = frozenset()  # read by the Zenoh result callback
+        self._buckets: dict[str, _Bucket] = {}
+        self._params_served: Counter[tuple[str, int]] = Counter()  # (worker, rollout) -> θ+ε served
+        self._joins = 0
         self.session: zenoh.Session | None = None
         self._job_bytes: bytes | None = None
         self._pubs: dict[str, zenoh.Publisher] = {}
@@ -122,23 +170,33 @@ class DistributedLearner:
         self._rows_queued = self.rollout_rows
         self.elapsed0 = float(meta.get("elapsed", 0.0))
         self.rollouts_run = int(meta.get("rollouts_run", 0))
+        self.rollbacks = int(meta.get("rollbacks", 0))
+        self.verifier.load_meta(meta.get("verify", {}))
         self.t_start = time.monotonic()
         self.last_warn = 0.0
 
     # --- callbacks (Zenoh threads) -------------------------------------------------------------
     def _on_result(self, sample: zenoh.Sample) -> None:
         key = str(sample.key_expr)
+        worker = key.rsplit("/", 1)[-1]
+        if worker not in self._members:  # before decoding: a flood from ids without a token costs nothing
+            self.rejects.add("member", f"result on {printable(key)} from a worker without a token", "result")
+            return
+        bucket = self._buckets.get(worker)
+        if bucket is None or not bucket.take():
+            self.rejects.add("rate", f"result of {worker} beyond its tickets and {RESULT_RATE:g}/s", "result")
+            return
         try:
             msg = codec.decode(sample.payload.to_bytes(), (codec.Result, codec.Decline))
         except codec.CodecError as e:
-            self.rejects.add(e.reason, e.detail, f"result on {key}")
+            self.rejects.add(e.reason, e.detail, f"result on {printable(key)}")
             return
         if msg.run != self.run_id or key != keys.result(self.run_id, msg.worker):
-            self.rejects.add("foreign", f"{msg.TYPE} of run {msg.run} from {msg.worker} on {key}", "result")
+            self.rejects.add("foreign", f"{msg.TYPE} of run {msg.run} from {msg.worker} on {printable(key)}", "result")
         elif msg.epoch != self.epoch:
             self.rejects.add("foreign", f"{msg.TYPE} for another learner incarnation ({msg.epoch})", "result")
         else:
-            self.events.put((msg.TYPE, msg))
+            self._enqueue(self.events, (msg.TYPE, msg), "result")
 
     def _on_liveliness(self, sample: zenoh.Sample) -> None:
         key = str(sample.key_expr)
@@ -147,7 +205,15 @@ class DistributedLearner:
         except keys.KeyError_ as e:
             self.rejects.add("token", str(e), "liveliness")
             return
-        self.events.put(("up" if sample.kind == zenoh.SampleKind.PUT else "down", caps))
+        self._enqueue(self.control, ("up" if sample.kind == zenoh.SampleKind.PUT else "down", (caps, key)),
+                      "liveliness")
+
+    def _enqueue(self, q: queue.Queue, item, what: str) -> None:
+        """Queue an event from a Zenoh callback without blocking it; a full queue refuses (counted)."""
+        try:
+            q.put_nowait(item)
+        except queue.Full:
+            self.rejects.add("queue_full", f"{what} queue holds {q.maxsize} events", what)
 
     def _on_job_query(self, query: zenoh.Query) -> None:
         data = self._job_bytes
@@ -155,7 +221,12 @@ class DistributedLearner:
             query.reply(keys.job(self.run_id), data)
 
     def _on_params_query(self, query: zenoh.Query) -> None:
-        self.events.put(("params", query))
+        try:
+            self.param_queries.put_nowait(query)
+        except queue.Full:
+            self.rejects.add("queue_full", f"{PARAMS_MAX} params queries are waiting", "params query")
+            query.reply_err(b"busy: too many params queries waiting")
+            query.drop()
 
     # --- helpers ----------------------------------------------------------------------------
     def _answer_params(self, query: zenoh.Query) -> None:
@@ -172,6 +243,14 @@ class DistributedLearner:
             self.rejects.add("stale", f"params request for update {req.update} of {req.run}", "params query")
             query.reply_err(b"stale or foreign params request")
             return
+        held, served = self._held_indices(req.worker), self._params_served
+        if not set(req.indices) <= held or any(served[(req.worker, i)] >= 3 for i in req.indices):
+            # θ+ε only of rollouts the asker holds a ticket for, each at most three times an update
+            self.rejects.add("rate", f"params request of {req.worker} for rollouts it holds no ticket for, or "
+                             "asked for too often", "params query")
+            query.reply_err(b"params only for rollouts of your tickets")
+            return
+        served.update((req.worker, i) for i in req.indices)
         lay = self.task.layout
         if len(req.indices) * lay.n_steps * lay.n_dof * lay.n_basis > codec.MAX_ELEMENTS:
             self.rejects.add("size", f"params request for {len(req.indices)} rollouts from {req.worker}", "params query")
@@ -203,6 +282,8 @@ class DistributedLearner:
         self._job_bytes = codec.encode(self._job(b, wave, now))
         self._job_digest = codec.digest(self._job_bytes)
         self._put(keys.job(self.run_id), self._job_bytes)
+        for t in wave:
+            self._credit(t.worker)
         in_job = {t.ticket for t in wave}
         self._send_assignments([t for t in tickets if t.ticket not in in_job], now)
 
@@ -214,9 +295,22 @@ class DistributedLearner:
         for t in tickets:
             if t.backup_of is not None:
                 log.info("backup of ticket %d (a suspect worker's) given to %s", t.backup_of, t.worker)
+            self._credit(t.worker)
             a = codec.Assign(self.run_id, self.epoch, self.sched.update, t.worker, t.ticket, t.indices,
                              _seconds_left(t, now), self._job_digest)
             self._put(keys.assign(self.run_id, t.worker), codec.encode(a))
+
+    def _credit(self, worker: str) -> None:
+        """A ticket for ``worker``: room for its result (and one replay) in its rate bucket."""
+        b = self._buckets.get(worker)
+        if b is not None:
+            b.credit(2.0)
+
+    def _held_indices(self, worker: str) -> set[int]:
+        """Rollouts of the open update in ``worker``'s active tickets and checks."""
+        held = {i for t in self.sched.tickets.values() if t.worker == worker and t.state == "active" for i in t.indices}
+        held.update(i for c in self.checks.values() if c.checker == worker for i in c.indices)
+        return held
 
     def _prefetch(self) -> None:
         """The update's noise (and PI²'s cost-independent projections), computed while the rollouts run
@@ -250,37 +344,254 @@ class DistributedLearner:
         return True
 
     def _handle(self, kind: str, obj, now: float) -> None:
-        if kind == "result":
+        if kind in ("result", "decline") and obj.ticket in self.checks:
+            self._check_answer(kind, obj, now)
+        elif kind in ("result", "decline") and self.verifier.quarantined(obj.worker):
+            self.rejects.add("quarantined", f"{kind} of quarantined worker {obj.worker}", kind)
+        elif kind == "result":
             if self._other_job(obj):
                 return
             why = self.sched.accept(obj, now)
             if why is not None:
                 self.rejects.add(why, f"result of {obj.worker} for update {obj.update} ticket {obj.ticket}", "result")
+            else:
+                self._accepted(obj, now)
         elif kind == "decline":
             if self._other_job(obj):
                 return
             if self.sched.decline(obj.worker, obj.ticket):
-                log.warning("worker %s declined: %s", obj.worker, obj.reason)
+                log.warning("worker %s declined: %s", obj.worker, printable(obj.reason, 300))
         elif kind == "up":
-            new = obj.worker not in self.sched.workers
-            self.sched.worker_up(obj)
-            if new:
-                log.info("worker %s joined (%s, concurrency %d)%s", obj.worker, obj.kind, obj.concurrency,
-                         "" if obj.supports(self.task.name) else f" but does not serve {self.task.name}")
+            self._member_up(*obj)
         elif kind == "down":
-            pub = self._pubs.pop(keys.assign(self.run_id, obj.worker), None)
-            if pub is not None:
-                try:
-                    pub.undeclare()
-                except Exception:
-                    log.exception("undeclaring the assign publisher of %s failed", obj.worker)
-            n = self.sched.worker_down(obj.worker)
-            log.info("worker %s left%s", obj.worker, f"; {n} rollouts reassigned" if n else "")
+            caps, key = obj
+            if self._tokens.get(caps.worker) != key:
+                return  # not the token it joined with (someone else's token naming it): it stays
+            if self._still_alive(key):
+                self.rejects.add("token", f"{caps.worker}'s token was withdrawn by another holder", "liveliness")
+                return  # a copy of its token declared and withdrawn by someone else: it stays
+            self._member_down(caps.worker, "left")
         elif kind == "params":
             try:
                 self._answer_params(obj)
             finally:
                 obj.drop()  # finalize the query now (the asker waits for it), not when GC gets to it
+
+    # --- membership ------------------------------------------------------------------------------
+    def _member_up(self, caps: keys.Capabilities, key: str) -> None:
+        name = caps.worker
+        if self.verifier.quarantined(name):
+            self.rejects.add("quarantined", f"token of quarantined worker {name}", "liveliness")
+            return
+        known = self._tokens.get(name)
+        if known is not None:
+            if known != key:  # one token per member: a second one must not change what it serves
+                self.rejects.add("token", f"a second token for worker {name} ({printable(key)})", "liveliness")
+            return
+        if len(self._tokens) >= self.cfg.max_workers and not self._make_room():
+            self.rejects.add("members", f"{len(self._tokens)} members already; token {printable(key)} ignored",
+                             "liveliness")
+            return
+        caps = dataclasses.replace(caps, concurrency=min(caps.concurrency, CONCURRENCY_CAP))
+        self._tokens[name] = key
+        self._buckets[name] = _Bucket(RESULT_RATE, RESULT_BURST)
+        self._members = frozenset(self._tokens)
+        self.sched.worker_up(caps)
+        self._joins += 1
+        if self._joins <= JOIN_LOG or self._joins % 100 == 0:
+            log.info("worker %s joined (%s, concurrency %d)%s%s", name, caps.kind, caps.concurrency,
+                     "" if caps.supports(self.task.name) else f" but does not serve {self.task.name}",
+                     f" [{self._joins} joins so far]" if self._joins > JOIN_LOG else "")
+
+    def _still_alive(self, key: str) -> bool:
+        """Whether a liveliness token with exactly ``key`` is still declared on the network."""
+        if self.session is None:
+            return False
+        try:
+            return any(r.ok is not None and str(r.ok.key_expr) == key
+                       for r in self.session.liveliness().get(key, timeout=1.0))
+        except Exception:
+            log.exception("liveliness query for %s failed", printable(key))
+            return False
+
+    def _make_room(self) -> bool:
+        """At the member cap: forget the longest-known member that never delivered and holds no work."""
+        for name in self._tokens:
+            w = self.sched.workers.get(name)
+            if w is not None and w.rollouts == 0 and not self.sched.inflight(name) \
+                    and not any(c.checker == name for c in self.checks.values()):
+                self._member_down(name, "was dropped (never delivered; the member cap is reached)", quiet=True)
+                return True
+        return False
+
+    def _member_down(self, name: str, what: str, *, quiet: bool = False) -> None:
+        self._tokens.pop(name, None)
+        self._buckets.pop(name, None)
+        self._members = frozenset(self._tokens)
+        pub = self._pubs.pop(keys.assign(self.run_id, name), None)
+        if pub is not None:
+            try:
+                pub.undeclare()
+            except Exception:
+                log.exception("undeclaring the assign publisher of %s failed", name)
+        n = self.sched.worker_down(name)
+        if not quiet or n:
+            log.info("worker %s %s%s", name, what, f"; {n} rollouts reassigned" if n else "")
+
+    # --- verification ----------------------------------------------------------------------------
+    def _accepted(self, r, now: float) -> None:
+        """A result counted for the open update: which of its rollouts must be recomputed first."""
+        w = self.sched.workers.get(r.worker)
+        pick = self.verifier.select(r.worker, w.caps.kind if w is not None else "sim", r.indices)
+        for i in r.indices:
+            self.verified[i] = w is not None and w.caps.kind == "robot"  # robots: trusted by identity
+        if pick:
+            self.waiting.append(Check(self.sched.update, pick, r.worker, now))
+
+    def _checked(self) -> bool:
+        return not self.waiting and not self.checks
+
+    def _serve_checks(self, now: float) -> None:
+        """Give waiting checks to idle trusted workers, or recompute them here when no other trusted
+        worker exists or one has waited longer than the deadline; void checks past theirs."""
+        for tid, c in list(self.checks.items()):
+            if now > c.deadline or c.checker not in self.sched.workers:
+                del self.checks[tid]
+                self._check_here(c, f"{c.checker} did not answer the check")
+        if not self.waiting:
+            return
+        waiting, self.waiting = self.waiting, []
+        for c in waiting:
+            if self._rollback_to is not None:
+                self.waiting.append(c)
+                continue
+            w = self._checker(c)
+            if w is not None:
+                self._give_check(c, w, now)
+            elif now - c.since > self.cfg.deadline or not self._any_checker(c):
+                self._check_here(c)
+            else:
+                self.waiting.append(c)
+
+    def _checker_ok(self, name: str, w, c: Check) -> bool:
+        return (name != c.original and self.verifier.trusted(name) and w.caps.kind == "sim"
+                and w.caps.supports(self.task.name) and not w.declined and not w.stalled)
+
+    def _any_checker(self, c: Check) -> bool:
+        return any(self._checker_ok(n, w, c) for n, w in self.sched.workers.items())
+
+    def _checker(self, c: Check):
+        busy = {k.checker for k in self.checks.values()}
+        for name in sorted(self.sched.workers):
+            w = self.sched.workers[name]
+            if name not in busy and not self.sched.inflight(name) and self._checker_ok(name, w, c):
+                return w
+        return None
+
+    def _give_check(self, c: Check, w, now: float) -> None:
+        sched = self.sched
+        c.checker, c.ticket = w.caps.worker, sched.next_ticket
+        sched.next_ticket += 1
+        c.deadline = now + sched._deadline(w, len(c.indices))
+        self.checks[c.ticket] = c
+        self._credit(c.checker)
+        a = codec.Assign(self.run_id, self.epoch, c.update, c.checker, c.ticket, c.indices,
+                         min(c.deadline - now, codec.MAX_DEADLINE), self._job_digest)
+        self._put(keys.assign(self.run_id, c.checker), codec.encode(a))
+
+    def _original(self, c: Check):
+        """The rows under check as arrays, or None when they are no longer accepted."""
+        rows = [self.sched.done.get(i) for i in c.indices]
+        if any(r is None or r.worker != c.original for r in rows):
+            return None
+        names = sorted(rows[0].metrics)
+        return (np.stack([r.q for r in rows]), np.array([r.phi for r in rows]), [r.status for r in rows],
+                {m: np.array([r.metrics.get(m, np.nan) for r in rows]) for m in names})
+
+    def _recompute(self, indices) -> tuple:
+        """The rollouts computed here, through the function a worker reports them with."""
+        b = self._batch
+        q, phi, status, _, metrics = report_rollouts(
+            self.task, run_seed=b.run_seed, update=b.update, theta=b.theta, sigma=b.sigma, noise_mode=b.noise_mode,
+            indices=list(indices), cov_factor=b.cov_factor, explicit=b.explicit,
+            on_error=lambda: log.exception("recomputing rollouts %s of update %d raised", list(indices), b.update))
+        self.verifier.stats["on_learner"] += len(indices)
+        return q, phi, status, metrics
+
+    def _check_here(self, c: Check, why: str = "") -> None:
+        orig = self._original(c)
+        if orig is None:
+            return
+        if why:
+            log.info("%s; the learner recomputes it", why)
+        truth = self._recompute(c.indices)
+        self.verifier.stats["checked"] += len(c.indices)
+        if same_rows(*orig, *truth):
+            self._confirm(c)
+        else:
+            self.verifier.stats["mismatches"] += 1
+            self._quarantine(c.original, f"its rollouts {list(c.indices)} of update {c.update} differ from the "
+                                         "learner's recomputation")
+
+    def _check_answer(self, kind: str, r, now: float) -> None:
+        c = self.checks[r.ticket]
+        if r.worker != c.checker or r.update != c.update or (kind == "result" and tuple(r.indices) != c.indices):
+            self.rejects.add("mismatch", f"{kind} of {r.worker} for check ticket {r.ticket} does not match it", kind)
+            return
+        del self.checks[r.ticket]
+        if kind == "decline":
+            self._check_here(c, f"{r.worker} declined a check")
+            return
+        orig = self._original(c)
+        if orig is None:
+            return
+        self.verifier.stats["checked"] += len(c.indices)
+        theirs = (r.q, r.phi, list(r.status), r.metrics)
+        if same_rows(*orig, *theirs):
+            self._confirm(c)
+            return
+        # they disagree: the learner's own recomputation decides who computed the rollouts wrong
+        self.verifier.stats["mismatches"] += 1
+        truth = self._recompute(c.indices)
+        what = f"rollouts {list(c.indices)} of update {c.update}"
+        if not same_rows(*theirs, *truth):
+            self._quarantine(c.checker, f"its check of {what} differs from the learner's recomputation")
+        if same_rows(*orig, *truth):
+            self._confirm(c)
+        else:
+            self._quarantine(c.original, f"its {what} differ from their recomputation")
+
+    def _confirm(self, c: Check) -> None:
+        for i in c.indices:
+            self.verified[i] = True
+        if self.verifier.confirm(c.original, len(c.indices)):
+            log.info("worker %s is trusted: %d of its rollouts matched their recomputation", c.original,
+                     self.verifier.standing[c.original].confirmed)
+
+    def _quarantine(self, name: str, why: str) -> None:
+        """Out for the run: its tickets and unconfirmed rows of the open update go back to the pool,
+        checks it held go to others, and earlier updates it delivered unconfirmed rows to are replayed."""
+        if not self.verifier.quarantine(name, why):
+            return
+        log.warning("worker %s quarantined for the run at update %d: %s", name, self.sched.update, why)
+        bad = [i for i, r in self.sched.done.items() if r.worker == name and not self.verified.get(i, False)]
+        if name in self._tokens:
+            self._member_down(name, "is out (quarantined)")
+        else:
+            self.sched.worker_down(name)
+        self.sched.revoke(bad)
+        for i in bad:
+            self.verified.pop(i, None)
+        self.waiting = [c for c in self.waiting if c.original != name]
+        for tid, c in list(self.checks.items()):
+            if c.original == name or c.checker == name:
+                del self.checks[tid]
+                if c.checker == name:
+                    c.checker, c.since = None, time.monotonic()
+                    self.waiting.append(c)
+        first = next((h.update for h in self.history if h.unconfirmed_from(name)), None)
+        if first is not None and (self._rollback_to is None or first < self._rollback_to):
+            self._rollback_to = first
 
     def _warn_idle(self, now: float) -> None:
         if now - self.last_warn > 15.0 and self.sched.pending and self.sched.eligible_count() == 0:  # O(W) last
@@ -291,45 +602,115 @@ class DistributedLearner:
                         self.task.name, ", ".join(self.cfg.connect), self.cfg.connect[0] if self.cfg.connect else "...")
 
     def _gather(self, on_tick) -> None:
-        """Run the open update until every rollout has a result."""
+        """Run the open update until every rollout has a result and every check is answered (or a
+        rollback is due)."""
         while True:
+            if self._rollback_to is not None:  # the open update is void: assign nothing more of it
+                return
             now = time.monotonic()
             for t in self.sched.expire(now):
                 log.warning("worker %s missed its deadline for %d rollouts of update %d; reassigning",
                             t.worker, len(t.indices), self.sched.update)
             self._send_assignments(self.sched.assign(now), now)
+            self._serve_checks(now)
             self._warn_idle(now)
             if on_tick is not None:
                 on_tick()
-            if self.sched.complete:
+            if self.sched.complete and self._checked():
                 return
             if self._stop:
                 raise Interrupted()
-            try:
-                kind, obj = self.events.get(timeout=0.05)
-                self._handle(kind, obj, time.monotonic())
-                while True:  # drain what else arrived
-                    kind, obj = self.events.get_nowait()
-                    self._handle(kind, obj, time.monotonic())
-            except queue.Empty:
-                pass
+            self._drain(0.05)
             if self._prefetch_due and self.sched.done:  # a worker is done: its core is free
                 self._prefetch()
 
+    def _drain(self, timeout: float) -> None:
+        """Handle what arrived: membership first (a result needs its worker known), then queries and
+        results; wait up to ``timeout`` s for the first event when none is there."""
+        got = False
+        for q in (self.control, self.param_queries, self.events):
+            while True:
+                try:
+                    item = q.get_nowait()
+                except queue.Empty:
+                    break
+                got = True
+                if q is self.param_queries:
+                    self._handle("params", item, time.monotonic())
+                else:
+                    self._handle(*item, time.monotonic())
+        if not got:
+            try:
+                kind, obj = self.events.get(timeout=timeout)
+            except queue.Empty:
+                return
+            self._handle(kind, obj, time.monotonic())
+
     def _tell(self, b):
         rows = self.sched.rows()
-        q = np.stack([r.q for _, r in rows])
-        phi = np.array([r.phi for _, r in rows])
-        status = [r.status for _, r in rows]
         for i, r in rows:  # robots: say why a rollout is left out of the update (PI2.tell drops non-ok rows)
             if r.status in ("rejected", "aborted"):
                 log.warning("update %d rollout %d %s by %s (left out of the update): %s", b.update, i, r.status,
-                            r.worker, r.reason or "no reason given")
+                            r.worker, printable(r.reason, 300) or "no reason given")
+        row = self._apply(b, rows)
+        self.history.append(_Applied(b.update, _fingerprint(b), rows, dict(self.verified)))
+        self.rollouts_run += sum(1 for i, _ in rows if i != EVAL_INDEX)
+        return row, rows
+
+    def _apply(self, b, rows):
+        """``opt.tell`` with the rows in batch order; a θ or σ that is not finite afterwards is undone
+        (the state before it restored) and stops the run."""
+        q = np.stack([r.q for _, r in rows])
+        phi = np.array([r.phi for _, r in rows])
+        status = [r.status for _, r in rows]
         names = sorted({m for _, r in rows for m in r.metrics})
         metrics = {m: np.array([r.metrics.get(m, np.nan) for _, r in rows]) for m in names}
         row = self.opt.tell(b.update, q, phi, status, metrics)
-        self.rollouts_run += sum(1 for i, _ in rows if i != EVAL_INDEX)
-        return row, rows
+        bad = checkpoint.nonfinite(self.opt.state())
+        if bad:
+            if self._good_state is not None:
+                self.opt.load_state(_copy(self._good_state))
+            raise PoisonedUpdate(f"update {b.update} made {bad} non-finite: not applied and not saved; the "
+                                 f"checkpoint holds the run before it (pi2 ... --resume {self.cfg.out} continues)")
+        return row
+
+    def _roll_back(self, to: int, writer) -> None:
+        """Void the applied updates from ``to`` on: restore the starting state, re-apply the recorded
+        updates before ``to`` (the same rows, so the same bits) and run ``to`` again, keeping its rows
+        from workers still in good standing."""
+        self._rollback_to = None
+        self.waiting, self.checks = [], {}
+        # a new incarnation: workers skip assignments of updates older than the newest they ran in one,
+        # and results still in flight for the voided updates now read as foreign
+        self.epoch = secrets.token_hex(8)
+        keep = [h for h in self.history if h.update < to]
+        again = next((h for h in self.history if h.update == to), None)
+        self.opt.load_state(_copy(self._base_state))
+        for h in keep:
+            b = self.opt.ask()
+            if b.update != h.update or _fingerprint(b) != h.fingerprint:
+                raise RuntimeError(f"replaying update {h.update} after a rollback gave another batch (update "
+                                   f"{b.update}): the optimizer is not deterministic")
+            self._apply(b, h.rows)
+        self.history = keep
+        self._known = again
+        for u in [u for u in self.extra if u >= to]:
+            del self.extra[u]
+        self.rollbacks += 1
+        log.warning("rolled back to update %d: from there on the run used results of a worker now quarantined "
+                    "that were never checked; updates %d-%d run again", to, to, self.sched.update)
+        self._unsent = None
+        writer.submit(self._snapshot())
+
+    def _known_rows(self, b) -> dict[int, Row]:
+        """After a rollback: the rows of the update run again that its first run got from workers in
+        good standing (the batch is the same, so they are still its results)."""
+        h, self._known = self._known, None
+        if h is None or h.update != b.update or h.fingerprint != _fingerprint(b):
+            return {}
+        rows = {i: r for i, r in h.rows if not self.verifier.quarantined(r.worker)}
+        self.verified = {i: h.verified.get(i, False) for i in rows}
+        return rows
 
     def _queue_rollouts(self, update: int, rows) -> None:
         self._rows.extend([update, i, r.worker, repr(r.start), repr(r.end), r.status] for i, r in rows)
@@ -380,8 +761,9 @@ class DistributedLearner:
         upto = self._rows_queued
         meta = {"run_id": self.run_id, "rollout_rows": upto, "elapsed": self.elapsed(),
                 "rollouts_run": self.rollouts_run, "dropped": self.rejects.snapshot(),
-                "reassigned": self.sched.stats.reassigned}
-        state = {k: np.array(v, copy=True) for k, v in self.opt.state().items()}
+                "reassigned": self.sched.stats.reassigned, "rollbacks": self.rollbacks,
+                "verify": self.verifier.meta()}
+        state = self._good_state = _copy(self.opt.state())
         curve, extra, out = list(self.opt.curve), dict(self.extra), self.cfg.out  # rows are never mutated
 
         def write() -> None:
@@ -426,11 +808,7 @@ class DistributedLearner:
                 raise Interrupted()
             if check is not None:
                 check()
-            try:
-                kind, obj = self.events.get(timeout=0.05)
-                self._handle(kind, obj, time.monotonic())
-            except queue.Empty:
-                pass
+            self._drain(0.05)
 
     def run(self, *, on_update=None, on_tick=None, wait_workers: int = 0, wait_timeout: float = 30.0,
             wait_check=None) -> list:
@@ -451,7 +829,8 @@ class DistributedLearner:
         decl = []
         writer = checkpoint.BackgroundWriter(min_interval=CHECKPOINT_EVERY)
         try:
-            if any(r.ok is not None for r in s.liveliness().get(keys.learner_token(self.run_id), timeout=2.0)):
+            mine = keys.learner_token(self.run_id)  # exactly: a wildcard token of a peer does not count
+            if any(r.ok is not None and str(r.ok.key_expr) == mine for r in s.liveliness().get(mine, timeout=2.0)):
                 raise RuntimeError(f"run id {self.run_id!r} already has a live learner on this network")
             decl.append(s.declare_subscriber(keys.all_results(self.run_id), guarded("result", log)(self._on_result)))
             decl.append(s.declare_queryable(keys.job(self.run_id), guarded("job query", log)(self._on_job_query)))
@@ -462,19 +841,27 @@ class DistributedLearner:
             log.info("learner %s: %s, %s, U=%d K=%d seed=%d on %s", self.run_id, self.task.name, cfg.algo, cfg.updates,
                      cfg.rollouts, cfg.seed, ", ".join(cfg.connect))
             self._wait_workers(wait_workers, wait_timeout, wait_check)
+            self._base_state = _copy(self.opt.state())
             told = None  # the previous update's row: its bookkeeping waits until the next job is out
             while not self.opt.done:
                 t0 = time.monotonic()
                 b = self.opt.ask()
+                _check_batch(b)
                 self._batch = b
-                self.sched.begin(b.update, b.indices)
+                self.verified = {}
+                self.sched.begin(b.update, b.indices, self._known_rows(b))
+                self._params_served.clear()
                 self._broadcast(b)
                 self._prefetch_due = hasattr(self.opt, "prefetch")
                 if self.prefetch_at == "broadcast":
                     self._prefetch()
                 if told is not None:
                     self._after_update(writer, told, on_update)
+                    told = None
                 self._gather(on_tick)
+                if self._rollback_to is not None:
+                    self._roll_back(self._rollback_to, writer)
+                    continue
                 row, rows = self._tell(b)
                 dt = time.monotonic() - t0
                 self.extra[row.update] = {"wall": round(self.elapsed(), 6), "update_s": round(dt, 6),
@@ -488,9 +875,12 @@ class DistributedLearner:
             final = self._batch.theta if self._batch is not None else getattr(self.opt, "theta", None)
             if final is not None:
                 np.save(cfg.out / "theta.npy", np.asarray(final, float))
-            st = self.sched.stats
-            log.info("learner %s done: %d updates in %.2f s; %d rollouts reassigned, %d backups, dropped %s",
-                     self.run_id, cfg.updates, self.elapsed(), st.reassigned, st.backups,
+            st, vs = self.sched.stats, self.verifier.stats
+            out = self.verifier.quarantined_workers()
+            log.info("learner %s done: %d updates in %.2f s; %d rollouts reassigned, %d backups; %d rollouts checked "
+                     "(%d recomputed here), %d mismatches, quarantined %s, %d rollbacks; dropped %s",
+                     self.run_id, cfg.updates, self.elapsed(), st.reassigned, st.backups, vs["checked"],
+                     vs["on_learner"], vs["mismatches"], ", ".join(sorted(out)) or "none", self.rollbacks,
                      self.rejects.snapshot() or "none")
             return self.opt.curve
         finally:
@@ -507,6 +897,66 @@ class DistributedLearner:
                     log.exception("undeclare failed")
             self._pubs.clear()
             s.close()
+
+
+@dataclass
+class _Applied:
+    """One update as applied: its batch's fingerprint, the rows told (batch order) and which of them
+    were confirmed by a recomputation."""
+
+    update: int
+    fingerprint: str
+    rows: list[tuple[int, Row]]
+    verified: dict[int, bool]
+
+    def unconfirmed_from(self, worker: str) -> bool:
+        return any(r.worker == worker and not self.verified.get(i, False) for i, r in self.rows)
+
+
+class _Bucket:
+    """A token bucket: ``rate`` tokens per second up to ``burst``, plus credits (thread-safe: the
+    Zenoh callback takes, the learner thread credits)."""
+
+    def __init__(self, rate: float, burst: float) -> None:
+        self.rate, self.burst = rate, burst
+        self.tokens, self.t = burst, time.monotonic()
+        self._lock = threading.Lock()
+
+    def take(self) -> bool:
+        with self._lock:
+            now = time.monotonic()
+            if self.tokens < self.burst:  # time refills up to the burst; credits may stand above it
+                self.tokens = min(self.burst, self.tokens + (now - self.t) * self.rate)
+            self.t = now
+            if self.tokens >= 1.0:
+                self.tokens -= 1.0
+                return True
+            return False
+
+    def credit(self, n: float) -> None:
+        with self._lock:
+            self.tokens += n
+
+
+def _copy(state: dict) -> dict:
+    return {k: np.array(v, copy=True) for k, v in state.items()}
+
+
+def _fingerprint(b) -> str:
+    """What makes two batches the same work: seed, update, indices, noise mode, θ, σ and the optional arrays."""
+    h = hashlib.blake2b(digest_size=16)
+    h.update(repr((b.run_seed, b.update, tuple(b.indices), b.noise_mode, bool(b.final))).encode())
+    for a in (b.theta, b.sigma, b.cov_factor, b.explicit):
+        h.update(b"-" if a is None else np.ascontiguousarray(a, float).tobytes())
+    return h.hexdigest()
+
+
+def _check_batch(b) -> None:
+    """A batch whose θ or σ is not finite is never sent (an optimizer must not get there; say so)."""
+    for name, a in (("θ", b.theta), ("σ", b.sigma), ("the covariance factor", b.cov_factor),
+                    ("the explicit parameters", b.explicit)):
+        if a is not None and not np.all(np.isfinite(a)):
+            raise PoisonedUpdate(f"update {b.update}: {name} is not finite; the run stops without sending it")
 
 
 def _seconds_left(t, now: float) -> float:

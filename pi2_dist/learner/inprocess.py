@@ -15,10 +15,16 @@ from pi2_dist.worker.execute import run_batch
 
 
 def step(task: Task, opt, *, threads: int = 1) -> CurveRow:
-    """One ask → rollouts → tell cycle."""
+    """One ask → rollouts → tell cycle. A θ that is not finite afterwards stops the run
+    (:class:`~pi2_dist.learner.distributed.PoisonedUpdate`) before anything uses it."""
     b = opt.ask()
     res = run_batch(task, b, threads=threads)
-    return opt.tell(b.update, res.q, res.phi, res.status, res.metrics)
+    row = opt.tell(b.update, res.q, res.phi, res.status, res.metrics)
+    if not np.all(np.isfinite(opt.theta)):
+        from pi2_dist.learner.distributed import PoisonedUpdate
+
+        raise PoisonedUpdate(f"update {b.update} made θ non-finite: the run stops")
+    return row
 
 
 def run_inprocess(task: Task, opt, *, threads: int = 1,

@@ -133,10 +133,15 @@ class Scheduler:
         deadline_min: the smallest deadline of a ticket, seconds.
         slack: a ticket's deadline is at least ``slack × n × (measured seconds per rollout)``.
         rollout_time: expected seconds per rollout before any is measured (robots: the movement).
+        max_share: no worker holds (in flight plus done) more than this fraction of an update's
+            rollouts while another worker could take them (1.0: no cap).
     """
 
     def __init__(self, task: str, n_steps: int, *, deadline_min: float = 5.0, slack: float = 4.0,
-                 rollout_time: float = 0.01, robot_time: float = 0.0) -> None:
+                 rollout_time: float = 0.01, robot_time: float = 0.0, max_share: float = 1.0) -> None:
+        if not 0.0 < max_share <= 1.0:
+            raise ValueError(f"max_share must be in (0, 1], got {max_share}")
+        self.max_share = float(max_share)
         self.task = task
         self.n_steps = n_steps
         self.deadline_min = float(deadline_min)
@@ -159,6 +164,7 @@ class Scheduler:
         self._queue: list[tuple[int, int]] = []  # heap (batch position, index), exactly ``pending``
         self._suspects: set[int] = set()  # active tickets that may get a backup
         self._penalized: set[str] = set()  # known workers with penalty > 0
+        self._held: dict[str, int] = {}  # worker -> rollouts of the open update it delivered (max_share)
 
     # --- membership ----------------------------------------------------------------------------
     def worker_up(self, caps: Capabilities) -> None:
@@ -192,8 +198,9 @@ class Scheduler:
         return sum(1 for w in self.workers.values() if self._eligible(w))
 
     # --- an update ---------------------------------------------------------------------------------
-    def begin(self, update: int, indices) -> None:
-        """Open update ``update`` with rollouts ``indices`` (older tickets become stale)."""
+    def begin(self, update: int, indices, known: dict[int, Row] | None = None) -> None:
+        """Open update ``update`` with rollouts ``indices`` (older tickets become stale); ``known``:
+        rows already at hand (an update replayed after a rollback keeps its honest results)."""
         for ids in self._by_worker.values():
             for i in ids:
                 self.tickets[i].state = "voided"
@@ -206,10 +213,13 @@ class Scheduler:
         self._free = {name for name, w in self.workers.items() if w.caps.concurrency > 0}
         self.update = int(update)
         self.order = {int(i): k for k, i in enumerate(indices)}
-        self.pending = set(self.order)
-        self._queue = [(k, i) for i, k in self.order.items()]
+        self.done = {int(i): r for i, r in (known or {}).items() if int(i) in self.order}
+        self.pending = set(self.order) - self.done.keys()
+        self._queue = [(k, i) for i, k in self.order.items() if i in self.pending]
         heapq.heapify(self._queue)
-        self.done = {}
+        self._held = {}
+        for r in self.done.values():
+            self._held[r.worker] = self._held.get(r.worker, 0) + 1
 
     @property
     def complete(self) -> bool:
@@ -327,13 +337,10 @@ class Scheduler:
         inflight = self._inflight
         free = {w.caps.worker: w.caps.concurrency - inflight.get(w.caps.worker, 0) for w in cands}
         cands.sort(key=lambda w: (inflight.get(w.caps.worker, 0), w.caps.worker))
-        shares, left = [], len(self.pending)  # the reference's shares, computed before taking anything
-        for k, w in enumerate(cands):
-            if not left:
-                break
-            share = min(math.ceil(left / (len(cands) - k)), free[w.caps.worker])
-            shares.append(share)
-            left -= share
+        cap = math.ceil(self.max_share * len(self.order)) if len(cands) > 1 else len(self.order)
+        shares = self._shares(cands, free, cap)
+        if not any(shares):  # every candidate holds its share already: the cap yields rather than stall
+            shares = self._shares(cands, free, len(self.order))
         total, queue = sum(shares), self._queue
         if 4 * total >= len(queue):  # most of the queue (the first wave): one sort beats popping each
             queue.sort()
@@ -344,9 +351,24 @@ class Scheduler:
         self.pending.difference_update(taken)
         out, pos = [], 0
         for w, share in zip(cands, shares):
-            out.append(self._issue(w, tuple(taken[pos:pos + share]), now))
+            if share:
+                out.append(self._issue(w, tuple(taken[pos:pos + share]), now))
             pos += share
         return out
+
+    def _shares(self, cands: list[WorkerState], free: dict[str, int], cap: int) -> list[int]:
+        """The pending rollouts split evenly over ``cands`` (in order), each share within the worker's free
+        capacity and its ``cap`` of the update (in flight plus delivered)."""
+        shares, left, inflight = [], len(self.pending), self._inflight
+        for k, w in enumerate(cands):
+            if not left:
+                break
+            name = w.caps.worker
+            share = min(math.ceil(left / (len(cands) - k)), free[name],
+                        max(0, cap - inflight.get(name, 0) - self._held.get(name, 0)))
+            shares.append(share)
+            left -= share
+        return shares
 
     def _backups(self, now: float) -> list[Ticket]:
         """Nothing pending: copy the open tickets of suspect workers (they missed a deadline before)
@@ -404,6 +426,23 @@ class Scheduler:
         self._void([t])
         return True
 
+    def revoke(self, indices: Iterable[int]) -> int:
+        """Take accepted rollouts of the open update back to the pending pool (their results were found
+        to be untrustworthy); returns how many went back."""
+        back = []
+        for i in indices:
+            r = self.done.pop(int(i), None)
+            if r is not None:
+                back.append(int(i))
+                left = self._held.get(r.worker, 0) - 1
+                if left > 0:
+                    self._held[r.worker] = left
+                else:
+                    self._held.pop(r.worker, None)
+        n = self._to_pending(back)
+        self.stats.reassigned += n
+        return n
+
     def _void(self, tickets: Iterable[Ticket]) -> int:
         """Void the given tickets that are active; their rollouts that no other active ticket
         covers go back to the pending pool. Returns how many went back."""
@@ -426,8 +465,9 @@ class Scheduler:
             return "unknown_ticket"
         if t.worker != r.worker:
             return "wrong_worker"
-        if w is not None and tuple(r.indices) == t.indices:
-            w.stalled = False  # it is alive and delivering its own work, late or not
+        if w is not None and tuple(r.indices) == t.indices and t.state != "done":
+            w.stalled = False  # it is alive and delivering its own work, late or not (a replay of a done
+            # ticket says nothing of its speed: anyone holding its result can send it again)
             per = max(now - t.issued, 0.0) / len(t.indices)  # and we learn its speed
             w.est = per if w.est is None else 0.7 * w.est + 0.3 * per
         if t.state == "done":
@@ -456,6 +496,7 @@ class Scheduler:
             self.done[i] = Row(r.q[k], float(r.phi[k]), r.status[k], r.reason[k],
                                {m: float(v[k]) for m, v in r.metrics.items()}, float(r.start[k]), float(r.end[k]),
                                r.worker)
+        self._held[r.worker] = self._held.get(r.worker, 0) + len(t.indices)
         if w is not None:
             if t.backup_of is None and w.penalty:
                 w.penalty = 0  # on time with its own ticket: trusted again

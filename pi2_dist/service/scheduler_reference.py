@@ -202,8 +202,9 @@ class ReferenceScheduler:
             return "unknown_ticket"
         if t.worker != r.worker:
             return "wrong_worker"
-        if w is not None and tuple(r.indices) == t.indices:
-            w.stalled = False  # it is alive and delivering its own work, late or not
+        if w is not None and tuple(r.indices) == t.indices and t.state != "done":
+            w.stalled = False  # it is alive and delivering its own work, late or not (a replay of a done
+            # ticket says nothing of its speed: anyone holding its result can send it again)
             per = max(now - t.issued, 0.0) / len(t.indices)  # and we learn its speed
             w.est = per if w.est is None else 0.7 * w.est + 0.3 * per
         if t.state == "done":
