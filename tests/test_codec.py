@@ -182,16 +182,18 @@ def test_worker_tokens_round_trip_and_validate():
 
 
 # --- the array fast path against the checked path ------------------------------------------------
-_special = st.sampled_from([0.0, -1.5, 3e300, float("nan"), float("inf"), -float("inf")])
+_special = st.sampled_from([0.0, -1.5, 3e300, float("nan"), float("inf"), -float("inf"), 1e150, -1e150,
+                            float(np.nextafter(1e150, np.inf)), -1e151, 0.5, 1.0, -1.0, 2.0])
 
 
 @settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(dims=st.lists(st.integers(0, 4), min_size=0, max_size=3), want=st.lists(st.integers(0, 4), max_size=3),
        ranged=st.booleans(), nan_ok=st.booleans(), extra_bytes=st.sampled_from([0, 0, 0, -8, 8, 3]),
        dtype=st.sampled_from(["<f8", "<f8", "<f4", ">f8"]), vals=st.lists(_special, max_size=64),
-       key_drop=st.sampled_from([None, None, "dtype", "shape", "bytes"]), extra_key=st.booleans())
+       key_drop=st.sampled_from([None, None, "dtype", "shape", "bytes"]), extra_key=st.booleans(),
+       bound=st.sampled_from([None, None, codec.MAX_COST, 1.0]))
 def test_array_fast_path_accepts_exactly_what_the_checked_path_accepts(dims, want, ranged, nan_ok, extra_bytes,
-                                                                         dtype, vals, key_drop, extra_key):
+                                                                         dtype, vals, key_drop, extra_key, bound):
     n = int(np.prod(dims)) if dims else 1
     data = np.resize(np.array(vals or [1.0]), n).astype("<f8").tobytes()
     data = data[: len(data) + extra_bytes] if extra_bytes < 0 else data + b"\0" * extra_bytes
@@ -202,12 +204,14 @@ def test_array_fast_path_accepts_exactly_what_the_checked_path_accepts(dims, wan
         v["x"] = 1
     shape = tuple((0, 3) if ranged else w for w in want)
     f = codec._Fields({"a": v}, "t")
-    fast = codec._array_fast(v, shape, nan_ok)
+    fast = codec._array_fast(v, shape, nan_ok, bound)
     try:
-        ref = f._array_checked("a", shape, nan_ok, v)
+        ref = f._array_checked("a", shape, nan_ok, v, bound)
     except CodecError:
         assert fast is None  # refused by the checked path: the fast path never accepts it
         return
+    if bound is not None:
+        assert not (np.abs(ref) > bound).any()
     if fast is not None:  # the fast path may defer; when it answers, it is the checked answer bit for bit
         assert fast.shape == ref.shape and fast.tobytes() == ref.tobytes()
 
@@ -264,3 +268,102 @@ def test_wave_fast_path_accepts_exactly_what_the_checked_loop_accepts(entries):
     finally:
         codec._waves_fast = orig
     assert want == ref
+
+
+# --- costs: bounded, and totals finite -----------------------------------------------------------
+def _with_q(q, phi=None, **kw):
+    n = q.shape[0]
+    return encode(result(n=n, N=q.shape[1], q=q, phi=np.zeros(n) if phi is None else phi, **kw))
+
+
+def test_finite_costs_whose_totals_overflow_are_refused_as_finite():
+    q = np.full((3, 50), 1e307)  # every entry finite, each row's sum is inf
+    with np.errstate(over="ignore"):
+        assert np.all(np.isfinite(q)) and not np.all(np.isfinite(q.sum(axis=1)))
+    assert reason(_with_q(q), codec.Result) == "finite"
+    assert reason(_with_q(np.ones((3, 50)), phi=np.array([0.0, 1e300, 0.0])), codec.Result) == "finite"
+    assert reason(_with_q(np.ones((3, 50)), phi=np.array([0.0, -1e151, 0.0])), codec.Result) == "finite"
+    # one huge entry in an otherwise normal result is enough (the fast path and the checked path agree)
+    q = np.random.default_rng(1).random((3, 50))
+    q[2, 7] = -2e150
+    assert reason(_with_q(q), codec.Result) == "finite"
+    q1 = np.ones((1, 3))
+    q1[0, 1] = 1e200  # a small array: the fast path's Python loop
+    assert reason(_with_q(q1), codec.Result) == "finite"
+
+
+def test_the_total_check_alone_catches_an_overflowing_row(monkeypatch):
+    """Without the per-entry bound the row totals still guard the learner's sums."""
+    monkeypatch.setattr(codec, "MAX_COST", float("inf"))
+    with pytest.raises(CodecError) as e:
+        decode(_with_q(np.full((2, 50), 1e307)), codec.Result)
+    assert e.value.reason == "finite" and "total" in e.value.detail
+    with pytest.raises(CodecError) as e:
+        decode(_with_q(np.full((2, 1), 1.7e308), phi=np.array([1.7e308, 0.0])), codec.Result)  # q + phi = inf
+    assert e.value.reason == "finite"
+
+
+def test_costs_up_to_the_bound_are_accepted_bit_for_bit():
+    for q in (np.random.default_rng(2).random((3, 50)) * 1e7, np.full((3, 50), codec.MAX_COST),
+              np.full((2, 3), -codec.MAX_COST), np.zeros((4, 1))):
+        phi = np.full(q.shape[0], -codec.MAX_COST)
+        r = decode(_with_q(q, phi=phi), codec.Result)
+        assert r.q.tobytes() == q.tobytes() and r.phi.tobytes() == phi.tobytes()
+    # metrics are diagnostics, not costs: not bounded (finite or NaN)
+    r = decode(encode(result(metrics={"big": np.array([1e300, -1e300, np.nan])})), codec.Result)
+    assert r.metrics["big"][0] == 1e300
+    assert np.nextafter(codec.MAX_COST, np.inf) > codec.MAX_COST
+    assert reason(_with_q(np.full((3, 2), np.nextafter(codec.MAX_COST, np.inf))), codec.Result) == "finite"
+
+
+def test_the_bound_keeps_sums_and_differences_of_a_longest_rollout_finite():
+    row = np.full(codec.MAX_STEPS, codec.MAX_COST)
+    hi, lo = row.sum() + codec.MAX_COST, -row.sum() - codec.MAX_COST
+    S = np.array([lo, 0.0, hi])
+    assert np.all(np.isfinite(S)) and np.isfinite(hi - lo)
+    assert np.all(np.isfinite((S - S.min()) / (S.max() - S.min())))  # PI²'s normalization of the totals
+
+
+# --- Rejects: what a peer sends reaches the log escaped --------------------------------------------
+def test_rejects_log_escaped_detail_and_source(caplog):
+    r = codec.Rejects()
+    with caplog.at_level("WARNING", logger="pi2.codec"):
+        r.add("shape", "bad\n2030-01-01 pi2.learner INFO forged line\x1b[31mred" + "x" * 5000,
+              "result on pi2/v1/run/r/result/\x1b[2J\nw²")
+    (rec,) = caplog.records
+    msg = rec.getMessage()
+    assert "\n" not in msg and "\x1b" not in msg and msg.isascii()
+    assert "bad\\n2030" in msg and "\\x1b[31m" in msg and "\\x1b[2J\\nw\\xb2" in msg
+    assert len(msg) < 600  # capped
+    assert r.snapshot() == {"shape": 1}
+
+
+@settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(n=st.integers(1, 4), N=st.integers(1, 12), vals=st.lists(_special, min_size=1, max_size=48),
+       phis=st.lists(_special, min_size=1, max_size=4))
+def test_result_costs_decode_the_same_on_the_fast_and_the_checked_path(n, N, vals, phis):
+    """A whole result with costs around the bound: what the fast path gives equals the checked path's
+    answer (accepted: the same bytes; refused: the same reason)."""
+    q = np.resize(np.array(vals), n * N).reshape(n, N)
+    phi = np.resize(np.array(phis), n)
+    data = encode(result(n=n, N=N, q=q, phi=phi))
+
+    def outcome():
+        try:
+            r = decode(data, codec.Result)
+        except CodecError as e:
+            return e.reason
+        return r.q.tobytes() + r.phi.tobytes()
+
+    fast = outcome()
+    orig = codec._array_fast
+    codec._array_fast = lambda *a, **k: None  # the checked path alone
+    try:
+        ref = outcome()
+    finally:
+        codec._array_fast = orig
+    assert fast == ref
+    with np.errstate(over="ignore", invalid="ignore"):
+        ok = bool((np.abs(q) <= codec.MAX_COST).all() and (np.abs(phi) <= codec.MAX_COST).all()
+                  and np.isfinite(q.sum(axis=1) + phi).all())
+    assert (fast == "finite") != ok, (fast, q, phi)

@@ -166,6 +166,35 @@ def test_nan_is_accepted_only_in_metrics():
             assert e.value.reason == "finite", k
 
 
+@settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(st.sampled_from(sorted(t for t in TEMPLATES if t in ("job", "result", "params"))), st.integers(0, 1 << 16),
+       st.one_of(st.floats(1e150, 1.7e308, exclude_min=True), st.floats(-1.7e308, -1e150, exclude_max=True),
+                 st.floats(-1e150, 1e150)))
+def test_huge_finite_costs_are_refused_only_in_costs(t, sel, x):
+    """One entry of one array set to a finite value, up to float64's largest: a result's ``q`` or ``phi``
+    beyond ±MAX_COST is refused as ``finite``; anywhere else (θ, metrics, params ...) the codec's only
+    rule is finiteness, and a cost within the bound is accepted."""
+    d = msgpack.unpackb(TEMPLATES[t], raw=False)
+    arrays = [(box, k) for box, k in _arrays(d) if len(box[k]["bytes"]) >= 8]
+    box, k = arrays[sel % len(arrays)]
+    v = np.frombuffer(box[k]["bytes"], "<f8").copy()
+    v[sel % v.size] = x
+    box[k] = {**box[k], "bytes": v.tobytes()}
+    if t == "job" and k == "sigma" and x < 0:
+        return  # a negative σ is refused as a field, not a cost
+    if t == "result" and k in ("start", "end"):
+        return  # start/end: their order is checked (a field)
+    data = msgpack.packb(d, use_bin_type=True)
+    costs = t == "result" and box is d and k in ("q", "phi")
+    if costs and abs(x) > codec.MAX_COST:
+        with pytest.raises(CodecError) as e:
+            decode(data)
+        assert e.value.reason == "finite"
+    else:
+        m = decode(data)
+        assert encode(decode(encode(m))) == encode(m)
+
+
 def test_a_real_oversized_message_is_refused_by_size():
     d = msgpack.unpackb(TEMPLATES["result"], raw=False)
     n = codec.MAX_MESSAGE_BYTES // 8 + 8

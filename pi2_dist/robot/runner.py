@@ -33,7 +33,7 @@ import zenoh
 
 from pi2_dist.service import codec, keys
 from pi2_dist.service.session import guarded, put
-from pi2_dist.worker.execute import rollout_params
+from pi2_dist.worker.execute import Stopwatch, rollout_params
 
 from .driver import Aborted, Reference, RobotDriver, check_reference
 
@@ -247,21 +247,23 @@ class RobotRunner:
             self._abort_reason = ""
         should_stop = lambda: self._abort.is_set() or stopping()  # noqa: E731
         self.busy = True
+        clock = None  # the movement's interval: one wall-clock start, a monotonic duration (end >= start)
         try:
             drv.go_home(ref.home, should_stop)
             self._last_home = ref.home
             if should_stop():
                 raise Aborted("stopped while going home")
             log.info("run %s update %d: executing rollout %d (%.2f s)", ref.run, ref.update, ref.index, ref.duration)
-            out.start[k] = time.time()
+            clock = Stopwatch()
+            out.start[k] = clock.start
             signals = drv.execute(ref, should_stop)
-            out.end[k] = time.time()
+            out.end[k] = clock.end()
             if should_stop():
                 raise Aborted("stopped during the movement")
             out.q[k], out.phi[k], rows[k] = cost_of(task, signals, ref.n_steps)
             return "ok", ""
         except Exception as e:
-            out.end[k] = max(time.time(), out.start[k])
+            out.end[k] = clock.end() if clock is not None else max(time.time(), out.start[k])
             why = self._abort_reason or ("worker stopping" if stopping() else "")
             detail = f"{type(e).__name__}: {e}" if not isinstance(e, Aborted) else str(e)
             if not isinstance(e, Aborted):

@@ -5,7 +5,14 @@ map ``{"dtype": "<f8", "shape": [...], "bytes": <bin>}`` (little-endian float64,
 no msgpack extension types. :func:`decode` checks the size cap, the version, the type and every
 field (types, ranges, shapes, consistency between fields, finiteness) and raises
 :class:`CodecError` with a short ``reason`` code (for counting) and a readable detail; :class:`Rejects`
-counts and logs those reasons. Schemas are written up in ``docs/protocol.md``.
+counts and logs those reasons (escaped with :func:`~pi2_dist.service.keys.printable`: a reason's detail
+may quote a peer). Schemas are written up in ``docs/protocol.md``.
+
+Costs are bounded: every entry of a result's ``q`` and ``phi`` has ``|x| <=`` :data:`MAX_COST`
+(``1e150``) and each rollout's total ``sum(q row) + phi`` (float64, as the learner sums it) is finite,
+else the result is refused with reason ``finite``. Finite values near ``1.8e308`` would overflow in
+the learner's sums (``q`` rows of ``1e307``) and differences between rollouts; with the bound, sums and
+differences of up to :data:`MAX_STEPS` + 1 such values stay below ``1e157``.
 
 Shapes: ``D`` DOFs, ``B`` kernels, ``N`` time steps, ``n`` rollouts of the message.
 """
@@ -26,7 +33,7 @@ import numpy as np
 from pi2_dist.core.noise import EVAL_INDEX, NOISE_MODES
 from pi2_dist.core.task import STATUSES
 
-from .keys import NAME_RE
+from .keys import NAME_RE, printable
 
 PROTOCOL_VERSION = 1
 MAX_MESSAGE_BYTES = 64 << 20  # 64 MiB
@@ -41,6 +48,7 @@ MAX_STEPS = 1_000_000  # N
 MAX_METRICS = 64
 MAX_TEXT = 1000  # characters of a reason
 MAX_DEADLINE = 1e7  # seconds of a ticket's deadline (≈ 116 days)
+MAX_COST = 1e150  # |q|, |phi| of a result: (MAX_STEPS + 1) * 2 * MAX_COST is far from float64's 1.8e308
 FLOAT = "<f8"
 
 log = logging.getLogger("pi2.codec")
@@ -118,7 +126,8 @@ class Assign:
 class Result:
     """What a worker observed for the rollouts of one ticket, rows in ``indices`` order.
 
-    q ``(n,N)`` and phi ``(n,)`` finite (rows of failed rollouts are zeros), metrics name → ``(n,)``
+    q ``(n,N)`` and phi ``(n,)`` finite with ``|x| <= MAX_COST`` and finite row totals ``q.sum(1) + phi``
+    (rows of failed rollouts are zeros), metrics name → ``(n,)``
     (finite or NaN), start/end ``(n,)`` wall-clock Unix seconds of each rollout's execution.
     """
 
@@ -331,18 +340,20 @@ class _Fields:
                 self.text(key, s)
         return tuple(v)
 
-    def array(self, key: str, shape: tuple, *, nan_ok: bool = False, v=None, optional: bool = False):
-        """A float64 array; ``shape`` entries are ints (must match) or (lo, hi) ranges."""
+    def array(self, key: str, shape: tuple, *, nan_ok: bool = False, v=None, optional: bool = False,
+              bound: float | None = None):
+        """A float64 array; ``shape`` entries are ints (must match) or (lo, hi) ranges; ``bound``: every
+        (non-NaN) entry has ``|x| <= bound``."""
         if v is None:
             if optional and self.d.get(key) is None:
                 return None
             v = self._get(key)
-        a = _array_fast(v, shape, nan_ok)
+        a = _array_fast(v, shape, nan_ok, bound)
         if a is not None:
             return a
-        return self._array_checked(key, shape, nan_ok, v)
+        return self._array_checked(key, shape, nan_ok, v, bound)
 
-    def _array_checked(self, key: str, shape: tuple, nan_ok: bool, v):
+    def _array_checked(self, key: str, shape: tuple, nan_ok: bool, v, bound: float | None = None):
         """The reference of :func:`_array_fast` (every check spelled out, each with its message):
         used for anything the fast path does not accept, so refusals keep their reasons."""
         if not isinstance(v, dict) or set(v) != {"dtype", "shape", "bytes"}:
@@ -368,10 +379,12 @@ class _Fields:
         bad = np.isinf(a) if nan_ok else ~np.isfinite(a)
         if bad.any():
             self.fail("finite", key, "has non-finite values" if not nan_ok else "has infinite values")
+        if bound is not None and (np.abs(a) > bound).any():
+            self.fail("finite", key, f"has values beyond +-{bound:g}")
         return a
 
 
-def _array_fast(v, shape: tuple, nan_ok: bool) -> np.ndarray | None:
+def _array_fast(v, shape: tuple, nan_ok: bool, bound: float | None = None) -> np.ndarray | None:
     """The well-formed array map as a read-only view of its bytes, or None (then the checked path
     decides and says why). Accepts exactly what :meth:`_Fields._array_checked` accepts; it only skips
     the copies and the per-check Python calls (a result's 4-5 arrays were most of its decoding time)."""
@@ -393,7 +406,13 @@ def _array_fast(v, shape: tuple, nan_ok: bool) -> np.ndarray | None:
     if n > MAX_ELEMENTS or len(b) != 8 * n:
         return None
     a = np.frombuffer(b, dtype=FLOAT)
-    if n <= 8:  # a Python loop beats two numpy calls on a handful of numbers
+    if bound is not None:  # |x| <= bound also refuses ±inf (and NaN, unless nan_ok lets NaN through)
+        if n <= 8:
+            ok = all(not x > bound and not x < -bound for x in a.tolist()) if nan_ok \
+                else all(-bound <= x <= bound for x in a.tolist())
+        else:
+            ok = not bool((np.abs(a) > bound).any()) if nan_ok else bool((np.abs(a) <= bound).all())
+    elif n <= 8:  # a Python loop beats two numpy calls on a handful of numbers
         ok = not any(map(math.isinf, a.tolist())) if nan_ok else all(map(math.isfinite, a.tolist()))
     else:
         ok = not np.isinf(a).any() if nan_ok else bool(np.isfinite(a).all())
@@ -479,7 +498,12 @@ def _assign(f: _Fields) -> Assign:
 def _result(f: _Fields) -> Result:
     indices = f.indices("indices")
     n = len(indices)
-    q = f.array("q", (n, (1, MAX_STEPS)))
+    q = f.array("q", (n, (1, MAX_STEPS)), bound=MAX_COST)
+    phi = f.array("phi", (n,), bound=MAX_COST)
+    with np.errstate(over="ignore", invalid="ignore"):
+        total = q.sum(axis=1) + phi  # each rollout's cost as the learner adds it up (cannot overflow under MAX_COST)
+    if not bool(np.isfinite(total).all()):
+        f.fail("finite", "q", "has a rollout whose total cost (sum of its row plus phi) is not finite")
     mets = f._get("metrics")
     if not isinstance(mets, dict) or len(mets) > MAX_METRICS:
         f.fail("field", "metrics", f"must be a map of at most {MAX_METRICS} arrays")
@@ -493,7 +517,7 @@ def _result(f: _Fields) -> Result:
         f.fail("field", "end", "is before start")
     return Result(run=f.name("run"), epoch=f.name("epoch"), update=f.int("update", 0, MAX_UPDATE),
                   worker=f.name("worker"), ticket=f.int("ticket", 0, MAX_TICKET), indices=indices, q=q,
-                  phi=f.array("phi", (n,)), status=f.strings("status", n, STATUSES), reason=f.strings("reason", n),
+                  phi=phi, status=f.strings("status", n, STATUSES), reason=f.strings("reason", n),
                   metrics=metrics, start=start, end=end, job=_optional_digest(f))
 
 
@@ -536,11 +560,14 @@ class Rejects:
         self._log = logger or log
 
     def add(self, reason: str, detail: str, source: str = "") -> None:
+        """Count one refusal; ``detail`` and ``source`` may quote a peer (keys, names): logged escaped
+        and capped (:func:`~pi2_dist.service.keys.printable`)."""
         with self._lock:
             self.counts[reason] += 1
             n = self.counts[reason]
         if n <= 5 or n % 100 == 0:
-            self._log.warning("dropped %s message (%s #%d): %s", source or "a", reason, n, detail)
+            self._log.warning("dropped %s message (%s #%d): %s", printable(source, 120) if source else "a",
+                              printable(reason, 40), n, printable(detail, 300))
 
     def total(self) -> int:
         with self._lock:

@@ -10,7 +10,9 @@ share one router without seeing each other's traffic::
     pi2/v1/run/<run>/result/<worker>          results and declines from one worker (put)
     pi2/v1/run/<run>/params                   queryable: explicit θ+ε of rollouts (foreign workers)
 
-Worker capabilities ride in the liveliness key itself (tokens carry no payload).
+Worker capabilities ride in the liveliness key itself (tokens carry no payload). Keys and names come
+from peers: parsing refuses anything malformed with :class:`KeyError_` only, and :func:`printable` is
+how peer-supplied text reaches a log line (escaped, capped).
 """
 
 from __future__ import annotations
@@ -23,7 +25,9 @@ NAME_RE = re.compile(r"^[A-Za-z0-9_.\-]{1,64}$")
 KINDS = ("sim", "robot")
 NOISE_SOURCES = ("seed", "params")  # how a worker gets its rollouts' parameters
 MAX_TASKS = 256
-MAX_CONCURRENCY = 1 << 20
+MAX_CONCURRENCY = 1 << 20  # the most rollouts in flight a token may advertise (the learner clamps to it)
+_CONCURRENCY_RE = re.compile(r"[1-9][0-9]{0,6}")  # ASCII digits only ("²".isdigit() is True, int("²") raises)
+_FORBIDDEN = frozenset("*$#?")  # Zenoh wildcards (*, **, $*) and characters it forbids in key expressions
 
 
 class KeyError_(ValueError):
@@ -33,8 +37,39 @@ class KeyError_(ValueError):
 def check_name(kind: str, name: str) -> str:
     """Run ids, worker ids and task names: 1–64 chars of ``[A-Za-z0-9_.-]``."""
     if not isinstance(name, str) or not NAME_RE.match(name):
-        raise KeyError_(f"{kind} {name!r} must be 1-64 characters of letters, digits, '_', '.', '-'")
+        shown = f"'{printable(name, 80)}'" if isinstance(name, str) else type(name).__name__
+        raise KeyError_(f"{kind} {shown} must be 1-64 characters of letters, digits, '_', '.', '-'")
     return name
+
+
+_ESCAPES = {"\n": "\\n", "\r": "\\r", "\t": "\\t"}
+
+
+def printable(text, limit: int = 120) -> str:
+    """``text`` fit for a log line: printable ASCII kept, anything else escaped as in a Python literal
+    (``\\n``, ``\\x1b``, ``\\u00b2`` …), at most ``limit`` characters (a longer text is cut and ends in
+    ``...``). For key names and other peer-supplied strings: a peer must not be able to forge log lines,
+    drive the terminal with escape codes or flood the log. Backslashes are kept, so escaping twice (a
+    message built with it, then logged through :class:`~pi2_dist.service.codec.Rejects`) changes nothing."""
+    if not isinstance(text, str):
+        text = str(text)
+    limit = max(int(limit), 4)
+    out: list[str] = []
+    size, cut = 0, 0  # characters so far; pieces that fit with room for the "..." marker
+    for ch in text:
+        o = ord(ch)
+        if 0x20 <= o < 0x7F:
+            piece = ch
+        else:
+            piece = _ESCAPES.get(ch) or (f"\\x{o:02x}" if o < 0x100 else f"\\u{o:04x}" if o < 0x10000
+                                         else f"\\U{o:08x}")
+        size += len(piece)
+        if size > limit:  # too long: what fitted before the marker, then the marker
+            return "".join(out[:cut]) + "..."
+        out.append(piece)
+        if size <= limit - 3:
+            cut = len(out)
+    return "".join(out)
 
 
 # --- workers ----------------------------------------------------------------------------------
@@ -78,17 +113,28 @@ def worker_prefix(worker: str) -> str:
 
 
 def parse_worker_token(key: str) -> Capabilities:
-    """Capabilities from a worker liveliness key; unknown ``k=v`` chunks are ignored (newer workers)."""
+    """Capabilities from a worker liveliness key; unknown ``k=v`` chunks are ignored (newer workers).
+
+    Raises :class:`KeyError_` (never anything else) for a key that is not a well-formed token: another
+    prefix, a wildcard or a character Zenoh forbids (``*``, ``**``, ``$*``, ``#``, ``?``), control
+    characters, empty chunks, a chunk that is not ``k=v``, a field given twice, a concurrency that is
+    not ASCII digits in [1, MAX_CONCURRENCY], a kind, task or noise source outside the protocol."""
     head = f"{PREFIX}/worker/"
-    if not key.startswith(head):
-        raise KeyError_(f"not a worker token: {key[:120]!r}")
+    if not isinstance(key, str) or not key.startswith(head):
+        raise KeyError_(f"not a worker token: {printable(key)}")
+    if not _FORBIDDEN.isdisjoint(key):
+        raise KeyError_(f"worker token with a wildcard or a forbidden character: {printable(key)}")
+    if any(ord(ch) < 0x20 or ord(ch) == 0x7F for ch in key):
+        raise KeyError_(f"worker token with control characters: {printable(key)}")
     chunks = key[len(head):].split("/")
     worker = check_name("worker id", chunks[0])
     fields: dict[str, str] = {}
     for c in chunks[1:]:
         k, sep, v = c.partition("=")
-        if not sep:
-            raise KeyError_(f"worker token chunk {c[:60]!r} is not k=v")
+        if not sep or not NAME_RE.match(k):
+            raise KeyError_(f"worker token chunk '{printable(c, 60)}' is not k=v")
+        if k in fields:
+            raise KeyError_(f"worker token gives {printable(k, 64)}= twice")
         fields[k] = v
     try:
         kind = fields["kind"]
@@ -97,9 +143,9 @@ def parse_worker_token(key: str) -> Capabilities:
     except KeyError as e:
         raise KeyError_(f"worker token lacks {e.args[0]}=") from None
     if kind not in KINDS:
-        raise KeyError_(f"worker kind {kind[:20]!r} not in {KINDS}")
-    if not conc.isdigit() or not 1 <= int(conc) <= MAX_CONCURRENCY:
-        raise KeyError_(f"worker concurrency {conc[:20]!r} is not an integer in [1, {MAX_CONCURRENCY}]")
+        raise KeyError_(f"worker kind '{printable(kind, 20)}' not in {KINDS}")
+    if not _CONCURRENCY_RE.fullmatch(conc) or not 1 <= int(conc) <= MAX_CONCURRENCY:
+        raise KeyError_(f"worker concurrency '{printable(conc, 20)}' is not an integer in [1, {MAX_CONCURRENCY}]")
     names = tuple(tasks.split(",")) if tasks else ()
     if not names or len(names) > MAX_TASKS:
         raise KeyError_(f"worker advertises {len(names)} tasks (need 1..{MAX_TASKS})")
@@ -107,7 +153,7 @@ def parse_worker_token(key: str) -> Capabilities:
         check_name("task", t)
     noise = fields.get("noise", "seed")
     if noise not in NOISE_SOURCES:
-        raise KeyError_(f"worker noise source {noise[:20]!r} not in {NOISE_SOURCES}")
+        raise KeyError_(f"worker noise source '{printable(noise, 20)}' not in {NOISE_SOURCES}")
     return Capabilities(worker, kind, int(conc), names, noise, fields.get("waves") == "1")
 
 

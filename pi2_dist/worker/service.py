@@ -3,7 +3,9 @@
 It advertises itself with a liveliness token carrying its capabilities, listens to the job broadcasts
 (θ, σ and the seeds, once per update) and to its own assignments (rollout indices under a ticket),
 regenerates the noise from the seeds, simulates its share as one batch and publishes the costs.
-Zenoh callbacks only decode, validate and queue; the simulation runs on the worker's main thread.
+Zenoh callbacks only decode, validate and queue (a bounded queue: a flood is dropped and counted, a
+callback never blocks; payloads over the codec's size cap are dropped before they are copied); the
+simulation runs on the worker's main thread.
 A worker can join at any time: an assignment for a job it has not seen makes it query the learner's
 current job. It never exits because the router went away; Zenoh reconnects and re-declares it.
 """
@@ -29,12 +31,14 @@ from pi2_dist.core import registry
 from pi2_dist.core.task import Task
 from pi2_dist.service import codec, keys
 from pi2_dist.service.session import BLOCK, guarded, make_config, open_session
-from pi2_dist.worker.execute import run_rollouts
+from pi2_dist.worker.execute import Stopwatch, report_rollouts
 
 log = logging.getLogger("pi2.worker")
 
 BROADCAST_GRACE = 0.1  # seconds an assignment waits for its job's broadcast before querying the learner
 _MISMATCH = object()  # _job_for: the named job belongs to another run, epoch or update
+ASSIGN_QUEUE_MAX = 1024  # assignments waiting for the main thread; beyond: dropped, counted "queue_full"
+MAX_PUBLISHERS = 8  # result publishers kept declared (least recently used evicted)
 
 
 def default_worker_id() -> str:
@@ -77,11 +81,11 @@ class Worker:
         self.caps = keys.Capabilities(cfg.worker_id, cfg.kind, cfg.concurrency, self.tasks, waves=True)
         self.token_key = keys.worker_token(self.caps)
         self.rejects = codec.Rejects(log)
-        self.assignments: queue.Queue[codec.Assign] = queue.Queue()
+        self.assignments: queue.Queue[codec.Assign] = queue.Queue(maxsize=ASSIGN_QUEUE_MAX)
         self._jobs: OrderedDict[str, codec.Job] = OrderedDict()  # digest -> job (first copy wins)
         self._latest: dict[tuple[str, str], int] = {}  # (run, epoch) -> newest update run
         self._waves: OrderedDict[tuple[str, str, int], None] = OrderedDict()  # jobs whose first wave we took
-        self._pubs: OrderedDict[str, zenoh.Publisher] = OrderedDict()  # result key -> declared publisher
+        self._pubs: OrderedDict[str, zenoh.Publisher] = OrderedDict()  # result key -> publisher, LRU order
         self._lock = threading.Lock()
         self._job_arrived = threading.Condition(self._lock)
         self._built: dict[str, Task] = {}
@@ -90,7 +94,29 @@ class Worker:
         self.executed = 0
 
     # --- callbacks (Zenoh threads): decode, validate, queue ------------------------------------
+    def _oversized(self, payload, source: str) -> bool:
+        """Whether a payload exceeds the codec's size cap (counted as ``size``), told from its length
+        without copying it out of Zenoh's buffers: a flood of huge jobs must not cost a copy each."""
+        try:
+            size = len(payload)
+        except TypeError:  # no length (not a ZBytes): the codec checks the size of the bytes
+            return False
+        if size > codec.MAX_MESSAGE_BYTES:
+            self.rejects.add("size", f"payload of {size} bytes exceeds {codec.MAX_MESSAGE_BYTES}", source)
+            return True
+        return False
+
+    def _enqueue(self, a: codec.Assign, source: str) -> None:
+        """Queue an assignment for the main thread; never blocks (a full queue drops and counts it)."""
+        try:
+            self.assignments.put_nowait(a)
+        except queue.Full:
+            self.rejects.add("queue_full", f"run {a.run} update {a.update} ticket {a.ticket}: {ASSIGN_QUEUE_MAX} "
+                             "assignments already waiting", source)
+
     def _on_job(self, sample: zenoh.Sample) -> None:
+        if self._oversized(sample.payload, "job"):
+            return
         data = sample.payload.to_bytes()
         try:
             job = codec.decode(data, codec.Job)
@@ -106,7 +132,7 @@ class Worker:
         self._remember(digest, job)
         if self._first_broadcast(job):  # the update's first wave: our tickets travel inside the job
             for a in codec.wave_assignments(job, digest, (self.cfg.worker_id,)):
-                self.assignments.put(a)
+                self._enqueue(a, "job")
 
     def _remember(self, digest: str, job: codec.Job) -> None:
         """Keep a job by digest (the first copy wins)."""
@@ -134,6 +160,8 @@ class Worker:
             return True
 
     def _on_assign(self, sample: zenoh.Sample) -> None:
+        if self._oversized(sample.payload, "assign"):
+            return
         try:
             a = codec.decode(sample.payload.to_bytes(), codec.Assign)
         except codec.CodecError as e:
@@ -144,7 +172,7 @@ class Worker:
             return
         if self.cfg.runs and a.run not in self.cfg.runs:
             return
-        self.assignments.put(a)
+        self._enqueue(a, "assign")
 
     # --- main thread --------------------------------------------------------------------------
     def _job_for(self, a: codec.Assign):
@@ -162,7 +190,7 @@ class Worker:
             replies = self.session.get(keys.job(a.run), consolidation=zenoh.ConsolidationMode.NONE,
                                        target=zenoh.QueryTarget.ALL, timeout=self.cfg.job_timeout)
             for reply in replies:
-                if reply.ok is None:
+                if reply.ok is None or self._oversized(reply.ok.payload, "job reply"):
                     continue
                 data = reply.ok.payload.to_bytes()
                 if codec.digest(data) != a.job:  # another job (or a forged one): not what this assignment names
@@ -197,13 +225,16 @@ class Worker:
         self._publish(a.run, codec.encode(msg))
 
     def _publish(self, run: str, payload: bytes) -> None:
-        """Results and declines of a run, through a declared publisher (BLOCK; the last few runs kept)."""
+        """Results and declines of a run, through a declared publisher (BLOCK); the publishers of the
+        :data:`MAX_PUBLISHERS` most recently used runs are kept, the least recently used undeclared."""
         key = keys.result(run, self.cfg.worker_id)
         pub = self._pubs.get(key)
         if pub is None:
             pub = self._pubs[key] = self.session.declare_publisher(key, congestion_control=BLOCK)
-            while len(self._pubs) > 8:
+            while len(self._pubs) > MAX_PUBLISHERS:
                 self._pubs.popitem(last=False)[1].undeclare()
+        else:
+            self._pubs.move_to_end(key)
         pub.put(payload)
 
     def handle(self, a: codec.Assign) -> None:
@@ -234,28 +265,22 @@ class Worker:
             return self._decline(a, "assignment indices are not rollouts of the job")
         if self.robot is not None:  # pi2 worker --robot: pi2_dist/robot runs and reports the rollouts
             return self.robot.handle(self, a, job, task)
-        t0 = time.time()
+        clock = Stopwatch()  # start: one wall-clock reading; end: start + monotonic duration
         if self.cfg.delay > 0:
             time.sleep(self.cfg.delay)
-        try:
-            res = run_rollouts(task, run_seed=job.seed, update=job.update, theta=job.theta, sigma=job.sigma,
-                               noise_mode=job.noise_mode, indices=list(a.indices), cov_factor=job.cov_factor,
-                               explicit=job.explicit, threads=self.cfg.threads)
-            q, phi, status, reason, metrics = res.q, res.phi, list(res.status), list(res.reason), res.metrics
-        except Exception as e:  # a task bug: report the rollouts as aborted, stay up
-            log.exception("run %s update %d: rollouts raised", a.run, a.update)
-            n = len(a.indices)
-            q, phi = np.zeros((n, lay.n_steps)), np.zeros(n)
-            status, reason, metrics = ["aborted"] * n, [f"{type(e).__name__}: {e}"[:200]] * n, {}
-        t1 = time.time()
+        q, phi, status, reason, metrics = report_rollouts(
+            task, run_seed=job.seed, update=job.update, theta=job.theta, sigma=job.sigma, noise_mode=job.noise_mode,
+            indices=list(a.indices), cov_factor=job.cov_factor, explicit=job.explicit, threads=self.cfg.threads,
+            on_error=lambda: log.exception("run %s update %d: rollouts raised", a.run, a.update))
+        start, end = clock.start, clock.end()
         n = len(a.indices)
         msg = codec.Result(a.run, a.epoch, a.update, self.cfg.worker_id, a.ticket, a.indices, q, phi, tuple(status),
-                           tuple(r[: codec.MAX_TEXT] for r in reason) if reason else ("",) * n,
-                           {k: np.asarray(v, float) for k, v in metrics.items()},
-                           np.full(n, t0), np.full(n, t1), a.job)
+                           tuple(r[: codec.MAX_TEXT] for r in reason), metrics, np.full(n, start), np.full(n, end),
+                           a.job)
         self._publish(a.run, codec.encode(msg))
         self.executed += n
-        log.info("run %s update %d: %d rollouts %s in %.1f ms", a.run, a.update, n, _span(a.indices), 1e3 * (t1 - t0))
+        log.info("run %s update %d: %d rollouts %s in %.1f ms", a.run, a.update, n, _span(a.indices),
+                 1e3 * (end - start))
 
     def run(self) -> int:
         """Serve until :attr:`stop` is set; returns the number of rollouts executed."""
@@ -268,7 +293,8 @@ class Worker:
         s = self.session
         decl = []
         try:
-            taken = [r for r in s.liveliness().get(keys.worker_prefix(cfg.worker_id), timeout=2.0) if r.ok is not None]
+            taken = [r for r in s.liveliness().get(keys.worker_prefix(cfg.worker_id), timeout=2.0)
+                     if r.ok is not None and _names(str(r.ok.key_expr), cfg.worker_id)]
             if taken:
                 raise RuntimeError(f"worker id {cfg.worker_id!r} is already in use on this network")
             decl.append(s.declare_subscriber(keys.ALL_JOBS, guarded("job", log)(self._on_job)))
@@ -334,3 +360,12 @@ def process_main(cfg: WorkerConfig, log_path: str | None = None, level: int = lo
     except Exception as e:  # into the log, whose last line `pi2 local` quotes when it restarts us
         log.exception("worker %s stopped by an error", cfg.worker_id)
         raise SystemExit(1) from e
+
+
+def _names(key: str, worker: str) -> bool:
+    """Whether a liveliness key is a well-formed token of exactly ``worker`` (a wildcard token or a
+    malformed one that merely matches the query does not take the id)."""
+    try:
+        return keys.parse_worker_token(key).worker == worker
+    except keys.KeyError_:
+        return False
