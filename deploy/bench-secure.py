@@ -64,10 +64,10 @@ def main() -> None:
         plain_client = {"mode": "client", "connect": {"endpoints": [ep]}, "scouting": {"multicast": {"enabled": False}}}
         plain = bench({"mode": "router", "listen": {"endpoints": [ep]}, "scouting": {"multicast": {"enabled": False}}},
                       plain_client, plain_client, tmp, n, size)
-        certs = make_certs(tmp / "certs")
+        certs = make_certs(tmp / "certs", workers=("bench",))
         ep = f"tls/127.0.0.1:{free_port()}"
         secured = bench(router_config(certs, listen=[ep]), client_config("learner", certs, connect=[ep]),
-                        client_config("worker", certs, connect=[ep]), tmp, n, size)
+                        client_config("worker", certs, connect=[ep], worker="bench"), tmp, n, size)
     print(f"{n} query/reply round trips of {size} B through a router on 127.0.0.1")
     print(f"{'':<28}{'open client':>12}{'median':>10}{'p90':>10}")
     for name, r in (("plain TCP", plain), ("TLS + usrpwd + ACL", secured)):

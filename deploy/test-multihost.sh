@@ -7,8 +7,8 @@
 #   worker w1 10.77.1.11
 #
 # Hosts of site B reach site A only through the two Zenoh routers (no IP forwarding anywhere).
-# Everything runs secured (mTLS + user/password + ACL) with configs rendered from deploy/zenoh/
-# by deploy/install-configs.sh and certificates from deploy/make-certs.sh. Then:
+# Everything runs secured (mTLS + user/password + ACL, one identity per worker) with certificates
+# and configs from deploy/make-certs.sh (which renders deploy/zenoh/ through install-configs.sh). Then:
 #   1. an undisturbed run;
 #   2. the same run again, cutting w2's cable mid-run (ip link set ... down), checking the learner
 #      sees w2 leave, bringing the cable back and checking that w2 rejoins and runs rollouts again;
@@ -108,10 +108,11 @@ reach "$T-w2" 10.77.1.1 && die "w2 reaches site A without a router"
 reach "$T-rb" 10.77.0.1 || die "router-b cannot reach router-a"
 
 # --- certificates and configs (exactly what an operator does, see deploy/README.md) ------------------
-"$HERE/make-certs.sh" "$WORK/certs" IP:10.77.1.1 IP:10.77.2.1 IP:10.77.0.1 IP:10.77.0.2 >/dev/null
-"$HERE/install-configs.sh" "$WORK/certs" "$WORK/etc" >/dev/null
-sed -i "s/lease: 10000/lease: $LEASE_MS/" "$WORK"/etc/*.json5
-grep -q "lease: $LEASE_MS" "$WORK/etc/worker.json5" || die "could not set the lease in the rendered configs"
+# one directory per role; the hosts share this file system, so the configs name the files where they are
+C="$WORK/certs"
+"$HERE/make-certs.sh" "$C" --install-dir "$C" --workers w1,w2 IP:10.77.1.1 IP:10.77.2.1 IP:10.77.0.1 IP:10.77.0.2 >/dev/null
+sed -i "s/lease: 10000/lease: $LEASE_MS/" "$C/router/router.json5" "$C/learner/learner.json5" "$C"/workers/*/worker.json5
+grep -q "lease: $LEASE_MS" "$C/workers/w2/worker.json5" || die "could not set the lease in the rendered configs"
 
 bg() { # bg NAME NS CMD... : start CMD in namespace NS, log to WORK/NAME.log
     local name="$1" ns="$2"; shift 2
@@ -126,17 +127,17 @@ wait_log() { # wait_log FILE PATTERN COUNT TIMEOUT
     done
 }
 
-bg router-a "$T-ra" "$PI2" router --config "$WORK/etc/router.json5" --listen tls/10.77.1.1:7447 --listen tls/10.77.0.1:7447
-bg router-b "$T-rb" "$PI2" router --config "$WORK/etc/router.json5" --listen tls/10.77.2.1:7447 --connect tls/10.77.0.1:7447
+bg router-a "$T-ra" "$PI2" router --config "$C/router/router.json5" --listen tls/10.77.1.1:7447 --listen tls/10.77.0.1:7447
+bg router-b "$T-rb" "$PI2" router --config "$C/router/router.json5" --listen tls/10.77.2.1:7447 --connect tls/10.77.0.1:7447
 wait_log "$WORK/router-a.log" "listening" 1 20 || die "router-a did not start: $(tail -3 "$WORK/router-a.log")"
 wait_log "$WORK/router-b.log" "listening" 1 20 || die "router-b did not start: $(tail -3 "$WORK/router-b.log")"
-bg w1 "$T-w1" "$PI2" worker --config "$WORK/etc/worker.json5" --connect tls/10.77.1.1:7447 --id w1 --tasks "$TASK" --delay "$DELAY"
+bg w1 "$T-w1" "$PI2" worker --config "$C/workers/w1/worker.json5" --connect tls/10.77.1.1:7447 --id w1 --tasks "$TASK" --delay "$DELAY"
 W1_PID=${PIDS[-1]}  # `ip netns exec` execs the worker: this is its pid
-bg w2 "$T-w2" "$PI2" worker --config "$WORK/etc/worker.json5" --connect tls/10.77.2.1:7447 --id w2 --tasks "$TASK" --delay "$DELAY"
+bg w2 "$T-w2" "$PI2" worker --config "$C/workers/w2/worker.json5" --connect tls/10.77.2.1:7447 --id w2 --tasks "$TASK" --delay "$DELAY"
 
 RUN=(--task "$TASK" --updates "$UPDATES" --rollouts "$ROLLOUTS" --seed "$SEED")
 learn() { # learn NAME: a learner on the learner host, in the background
-    bg "learner-$1" "$T-lr" "$PI2" learner --config "$WORK/etc/learner.json5" --connect tls/10.77.1.1:7447 \
+    bg "learner-$1" "$T-lr" "$PI2" learner --config "$C/learner/learner.json5" --connect tls/10.77.1.1:7447 \
         "${RUN[@]}" --out "$WORK/$1" --run-id "mh-$1" --deadline "$DEADLINE" --no-progress
     LEARNER=$!
 }

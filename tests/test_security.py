@@ -75,7 +75,7 @@ def _refused(conf: dict) -> bool:
 def net(tmp_path_factory):
     """Certificates of the lab CA, a foreign CA's, and one secured router on a free port."""
     d = tmp_path_factory.mktemp("secure")
-    certs, foreign = make_certs(d / "lab"), make_certs(d / "foreign")
+    certs, foreign = make_certs(d / "lab", workers=(W1, W2)), make_certs(d / "foreign", workers=(W1,))
     ep = f"tls/127.0.0.1:{free_port()}"
     r = Router(router_config(certs, listen=[ep]), d / "router.json5")
     yield certs, foreign, ep
@@ -83,11 +83,12 @@ def net(tmp_path_factory):
 
 
 def test_acl_denies_by_default_and_names_every_rule():
-    acl = acl_config()
+    acl = acl_config((W1, W2))
     assert acl["enabled"] is True and acl["default_permission"] == "deny"
     ids = {r["id"] for r in acl["rules"]}
     assert all(r["permission"] == "allow" for r in acl["rules"])
     assert {i for p in acl["policies"] for i in p["rules"]} == ids
+    assert {s["id"] for s in acl["subjects"]} == {i for p in acl["policies"] for i in p["subjects"]}
     # the protocol's real keys are covered by the rules meant for them
     inc = lambda pat, key: zenoh.KeyExpr(pat).includes(zenoh.KeyExpr(key))  # noqa: E731
     by = {r["id"]: r["key_exprs"] for r in acl["rules"]}
@@ -95,13 +96,24 @@ def test_acl_denies_by_default_and_names_every_rule():
     for rid, key in [("learner-publish", keys.job(RUN)), ("learner-publish", keys.assign(RUN, W1)),
                      ("learner-answer", keys.params(RUN)), ("learner-token", keys.learner_token(RUN)),
                      ("learner-listen", keys.all_results(RUN)), ("learner-members", keys.WORKERS),
-                     ("worker-publish", keys.result(RUN, W1)), ("worker-token", keys.worker_token(caps)),
-                     ("worker-listen", keys.ALL_JOBS), ("worker-listen", keys.all_assign(W1)),
-                     ("worker-ask", keys.job(RUN)), ("worker-members", keys.worker_prefix(W1))]:
+                     ("worker:w1:publish", keys.result(RUN, W1)), ("worker:w1:token", keys.worker_token(caps)),
+                     ("workers-listen", keys.ALL_JOBS), ("worker:w1:listen", keys.all_assign(W1)),
+                     ("worker:w1:receive", keys.assign(RUN, W1)),
+                     ("workers-ask", keys.job(RUN)), ("workers-members", keys.worker_prefix(W1))]:
         assert any(inc(p, key) for p in by[rid]), (rid, key)
-    # and a worker's publishing rule covers nothing a learner publishes
-    for key in (keys.job(RUN), keys.assign(RUN, W1), keys.params(RUN)):
-        assert not any(inc(p, key) for p in by["worker-publish"])
+    # a worker's own rules cover nothing a learner publishes, nor anything of another worker
+    w2_caps = keys.Capabilities(W2, tasks=("viapoint-10",))
+    for key in (keys.job(RUN), keys.assign(RUN, W1), keys.params(RUN), keys.result(RUN, W2)):
+        assert not any(inc(p, key) for p in by["worker:w1:publish"]), key
+    for key in (keys.worker_token(w2_caps), keys.WORKERS, keys.learner_token(RUN)):
+        assert not any(inc(p, key) for p in by["worker:w1:token"]), key
+    for rid in ("worker:w1:listen", "worker:w1:receive"):
+        assert not any(inc(p, keys.assign(RUN, W2)) for p in by[rid]), rid
+    # each worker's subject is its certificate CN and its user, both pi2-worker-<id>
+    (w1,) = [s for s in acl["subjects"] if s["id"] == "worker:w1"]
+    assert w1["cert_common_names"] == w1["usernames"] == ["pi2-worker-w1"]
+    # without workers nobody but the learner and routers may do anything
+    assert {s["id"] for s in acl_config()["subjects"]} == {"learner", "router"}
 
 
 def test_client_without_credentials_cannot_connect(net):
@@ -111,30 +123,30 @@ def test_client_without_credentials_cannot_connect(net):
     ca_only = json.loads(json.dumps(plain))
     ca_only["transport"] = {"link": {"tls": {"root_ca_certificate": certs.ca}}}
     assert _refused(ca_only)  # trusts the router but shows neither certificate nor password
-    no_pw = client_config("worker", certs, connect=[ep])
+    no_pw = client_config("worker", certs, connect=[ep], worker=W1)
     del no_pw["transport"]["auth"]
     assert _refused(no_pw)  # certificate, no password
-    wrong_pw = client_config("worker", certs, connect=[ep])
+    wrong_pw = client_config("worker", certs, connect=[ep], worker=W1)
     wrong_pw["transport"]["auth"]["usrpwd"]["password"] = "not-the-password"
     assert _refused(wrong_pw)
-    no_cert = client_config("worker", certs, connect=[ep])
+    no_cert = client_config("worker", certs, connect=[ep], worker=W1)
     for k in ("connect_certificate", "connect_private_key"):
         del no_cert["transport"]["link"]["tls"][k]
     assert _refused(no_cert)  # password, no certificate
-    tcp = client_config("worker", certs, connect=[ep.replace("tls/", "tcp/")])
+    tcp = client_config("worker", certs, connect=[ep.replace("tls/", "tcp/")], worker=W1)
     assert _refused(tcp)  # the router speaks only TLS
-    assert not _refused(client_config("worker", certs, connect=[ep]))  # the real thing connects
+    assert not _refused(client_config("worker", certs, connect=[ep], worker=W1))  # the real thing connects
 
 
 def test_untrusted_certificate_is_refused(net):
     certs, foreign, ep = net
     # a worker certificate from another CA, with the right password: the router refuses it
-    rogue = client_config("worker", foreign, connect=[ep])
+    rogue = client_config("worker", foreign, connect=[ep], worker=W1)
     rogue["transport"]["link"]["tls"]["root_ca_certificate"] = certs.ca
-    rogue["transport"]["auth"]["usrpwd"]["password"] = certs.passwords["pi2-worker"]
+    rogue["transport"]["auth"]["usrpwd"]["password"] = certs.password("worker", W1)
     assert _refused(rogue)
     # a client that trusts only another CA refuses our router (its server certificate)
-    wary = client_config("worker", certs, connect=[ep])
+    wary = client_config("worker", certs, connect=[ep], worker=W1)
     wary["transport"]["link"]["tls"]["root_ca_certificate"] = foreign.ca
     assert _refused(wary)
 
@@ -160,8 +172,8 @@ class Inbox:
 def test_worker_cannot_publish_jobs_or_theta_but_results_flow(net):
     certs, _, ep = net
     learner = _open(client_config("learner", certs, connect=[ep]))
-    w1 = _open(client_config("worker", certs, connect=[ep]))
-    w2 = _open(client_config("worker", certs, connect=[ep]))
+    w1 = _open(client_config("worker", certs, connect=[ep], worker=W1))
+    w2 = _open(client_config("worker", certs, connect=[ep], worker=W2))
     at_learner, at_w2 = Inbox(), Inbox()
     decl = [learner.declare_subscriber(keys.all_results(RUN), at_learner),
             w2.declare_subscriber(keys.ALL_JOBS, at_w2), w2.declare_subscriber(keys.all_assign(W2), at_w2),
@@ -200,8 +212,8 @@ def test_worker_cannot_publish_jobs_or_theta_but_results_flow(net):
 def test_liveliness_both_ways(net):
     certs, _, ep = net
     learner = _open(client_config("learner", certs, connect=[ep]))
-    w1 = _open(client_config("worker", certs, connect=[ep]))
-    w2 = _open(client_config("worker", certs, connect=[ep]))
+    w1 = _open(client_config("worker", certs, connect=[ep], worker=W1))
+    w2 = _open(client_config("worker", certs, connect=[ep], worker=W2))
     caps = keys.Capabilities(W1, tasks=("viapoint-10",))
     toks = [w1.liveliness().declare_token(keys.worker_token(caps)),
             learner.liveliness().declare_token(keys.learner_token(RUN))]
@@ -221,15 +233,15 @@ def test_liveliness_both_ways(net):
 
 def test_two_secured_routers_relay_between_sites(tmp_path):
     """Site 1: router r1 and the learner; site 2: router r2 (dials r1) and workers."""
-    certs = make_certs(tmp_path / "lab")
+    certs = make_certs(tmp_path / "lab", workers=(W1, W2, "w3"))
     ep1, ep2 = f"tls/127.0.0.1:{free_port()}", f"tls/127.0.0.1:{free_port()}"
     r1 = Router(router_config(certs, listen=[ep1]), tmp_path / "r1.json5")
     r2 = Router(router_config(certs, listen=[ep2], connect=[ep1]), tmp_path / "r2.json5")
     sessions = []
     try:
         learner, w, forger, w_site1 = sessions = [
-            _open(client_config(role, certs, connect=[ep])) for role, ep in
-            (("learner", ep1), ("worker", ep2), ("worker", ep2), ("worker", ep1))]
+            _open(client_config(role, certs, connect=[ep], worker=worker)) for role, worker, ep in
+            (("learner", None, ep1), ("worker", W1, ep2), ("worker", W2, ep2), ("worker", "w3", ep1))]
         at_learner, at_w, at_w1 = Inbox(), Inbox(), Inbox()
         decl = [learner.declare_subscriber(keys.all_results(RUN), at_learner),
                 w.declare_subscriber(keys.ALL_JOBS, at_w), w_site1.declare_subscriber(keys.ALL_JOBS, at_w1)]
@@ -252,14 +264,19 @@ def test_two_secured_routers_relay_between_sites(tmp_path):
 
 
 def test_secure_local_configs_are_valid_zenoh_configs(tmp_path):
-    sc = secure_local_configs(tmp_path)
+    sc = secure_local_configs(tmp_path, workers=("local-0", "local-1"))
     assert sc.endpoint.startswith("tls/127.0.0.1:")
-    for name, path in sc.files.items():
+    assert set(sc.worker_files) == {"local-0", "local-1"}
+    for name, path in [*sc.files.items(), *sc.worker_files.items()]:
         conf = zenoh.Config.from_file(str(path))
         assert json.loads(conf.get_json("mode")) == ("router" if name == "router" else "client")
         assert path.stat().st_mode & 0o077 == 0
-    assert (tmp_path / "certs" / "worker.key").stat().st_mode & 0o077 == 0
-    assert CertFiles.load(tmp_path / "certs").passwords.keys() == {"pi2-learner", "pi2-worker", "pi2-router"}
+    assert (tmp_path / "certs" / "workers" / "local-0" / "worker.key").stat().st_mode & 0o077 == 0
+    assert CertFiles.load(tmp_path / "certs").passwords.keys() == {"pi2-learner", "pi2-router", "pi2-worker-local-0",
+                                                                    "pi2-worker-local-1"}
+    # a later call with fewer workers revokes the others (pi2 local --resume with fewer workers)
+    sc = secure_local_configs(tmp_path, workers=("local-0",))
+    assert sc.certs.workers == ("local-0",) and set(sc.worker_files) == {"local-0"}
 
 
 def _costs(path: Path) -> list[str]:
@@ -271,7 +288,7 @@ def _costs(path: Path) -> list[str]:
 def test_secured_run_completes_with_the_same_curve(tmp_path):
     """pi2 router / worker / learner over TLS + user/password + ACL: same costs as the in-process run."""
     pi2 = str(Path(sys.executable).with_name("pi2"))
-    sc = secure_local_configs(tmp_path / "secure")
+    sc = secure_local_configs(tmp_path / "secure", workers=("w0", "w1"))
     ep, f = sc.endpoint, sc.files
     run = ["--task", "viapoint-kin-10", "--updates", "6", "--rollouts", "8", "--seed", "3"]
     logs = tmp_path / "logs"
@@ -281,7 +298,7 @@ def test_secured_run_completes_with_the_same_curve(tmp_path):
         procs.append(subprocess.Popen([pi2, "router", "--config", str(f["router"]), "--listen", ep],
                                       stdout=open(logs / "router.log", "w"), stderr=subprocess.STDOUT))
         for i in range(2):
-            procs.append(subprocess.Popen([pi2, "worker", "--config", str(f["worker"]), "--connect", ep,
+            procs.append(subprocess.Popen([pi2, "worker", "--config", str(sc.worker_files[f"w{i}"]), "--connect", ep,
                                            "--id", f"w{i}", "--tasks", "viapoint-kin-10", "-q"],
                                           stdout=open(logs / f"w{i}.log", "w"), stderr=subprocess.STDOUT))
         lr = subprocess.run([pi2, "learner", "--config", str(f["learner"]), "--connect", ep, *run,
@@ -323,9 +340,9 @@ def test_mixed_identity_connects_but_may_do_nothing(net):
     """A learner certificate with the worker's user name matches no ACL subject: default deny."""
     certs, _, ep = net
     mixed = client_config("learner", certs, connect=[ep])
-    mixed["transport"]["auth"]["usrpwd"] = {"user": "pi2-worker", "password": certs.passwords["pi2-worker"]}
+    mixed["transport"]["auth"]["usrpwd"] = {"user": "pi2-worker-w1", "password": certs.password("worker", W1)}
     learner = _open(client_config("learner", certs, connect=[ep]))
-    w = _open(client_config("worker", certs, connect=[ep]))
+    w = _open(client_config("worker", certs, connect=[ep], worker=W1))
     nobody = _open(mixed)
     at_learner, at_nobody = Inbox(), Inbox()
     decl = [learner.declare_subscriber(keys.all_results(RUN), at_learner),

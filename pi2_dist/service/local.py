@@ -13,6 +13,7 @@ import signal
 import socket
 import threading
 import time
+from collections.abc import Mapping
 from pathlib import Path
 
 from pi2_dist.learner.distributed import LearnerConfig, prepare
@@ -110,6 +111,19 @@ def start_workers(ctx, n: int, endpoint: str, log_dir: Path, *, threads: int = 1
 RESTARTS = 5  # default worker restarts per `pi2 local` run: a worker that keeps dying is a bug to read about
 
 
+def local_worker_id(i: int, generation: int = 0) -> str:
+    """The worker id of ``pi2 local``'s worker ``i`` after ``generation`` restarts: ``local-0``,
+    ``local-0-r1``, ..."""
+    return f"local-{i}" if generation == 0 else f"local-{i}-r{generation}"
+
+
+def local_worker_ids(n: int, restarts: int = RESTARTS) -> list[str]:
+    """Every worker id ``n`` local workers may run under with ``restarts`` restarts in all (any one
+    worker may take them all): ``pi2 local --secure`` issues an identity for each before the router
+    starts, since a router reads its users and access rules only when it starts."""
+    return [local_worker_id(i, g) for i in range(n) for g in range(max(restarts, 0) + 1)]
+
+
 def _exit(code) -> str:
     if code is not None and code < 0:
         try:
@@ -125,12 +139,23 @@ class LocalWorkers:
     learner re-sends the dead one's tickets meanwhile, so the curve is the same as without the death.
     At most ``restarts`` restarts per run; past them a death is only reported and the run goes on
     with the workers left — unless none is left, which stops the run with the reason (checkpoint
-    kept). ``restarts=0``: never restart, never stop (other workers may serve the run)."""
+    kept). ``restarts=0``: never restart, never stop (other workers may serve the run).
+
+    ``zenoh_config`` is one Zenoh config file for every worker; ``zenoh_configs`` maps each worker id
+    to its own (``pi2 local --secure``: one identity per worker id, see :func:`local_worker_ids`)."""
 
     def __init__(self, ctx, n: int, endpoint: str, log_dir: Path, *, threads: int = 1, run_id: str = "",
-                 zenoh_config: Path | None = None, restarts: int = RESTARTS) -> None:
-        self._spawn = lambda wid, log_file: _worker_process(ctx, wid, endpoint, log_file, threads=threads,
-                                                            run_id=run_id, zenoh_config=zenoh_config)
+                 zenoh_config: Path | None = None, zenoh_configs: Mapping[str, Path] | None = None,
+                 restarts: int = RESTARTS) -> None:
+        def spawn(wid: str, log_file: Path):
+            conf = zenoh_config
+            if zenoh_configs is not None:
+                if wid not in zenoh_configs:
+                    raise RuntimeError(f"no Zenoh config (identity) for local worker {wid}")
+                conf = zenoh_configs[wid]
+            return _worker_process(ctx, wid, endpoint, log_file, threads=threads, run_id=run_id, zenoh_config=conf)
+
+        self._spawn = spawn
         self.log_dir = log_dir
         self.restarts, self.restarts_left = restarts, restarts
         self.generation = [0] * n
@@ -146,7 +171,7 @@ class LocalWorkers:
 
     def _launch(self, i: int) -> None:
         g = self.generation[i]
-        self.ids[i] = f"local-{i}" if g == 0 else f"local-{i}-r{g}"
+        self.ids[i] = local_worker_id(i, g)
         self.logs[i] = self.log_dir / (f"worker-{i}.log" if g == 0 else f"worker-{i}-r{g}.log")
         self.procs[i] = self._spawn(self.ids[i], self.logs[i])
 
@@ -210,14 +235,15 @@ def run_local(cfg: LearnerConfig, *, workers: int, threads: int = 1, on_learner=
               secure: bool = False, restarts: int = RESTARTS) -> list:
     """Run a whole learning job on this machine; returns the curve. ``cfg.connect`` is overwritten.
     ``resume``: continue the run in ``cfg.out`` from its checkpoint. ``secure``: TLS + user/password
-    + ACL on loopback, with throwaway certificates in ``cfg.out/secure``. ``restarts``: worker
+    + ACL on loopback, with throwaway certificates in ``cfg.out/secure``: the learner and every worker
+    id (restarts included) have their own identity. ``restarts``: worker
     processes that die mid-run are restarted up to that many times (:class:`LocalWorkers`)."""
     ctx = mp.get_context("spawn")
     log_dir = cfg.out / "logs"
     log_dir.mkdir(parents=True, exist_ok=True)
     procs, local = [], None
     try:
-        sec = secure_local_configs(cfg.out / "secure") if secure else None
+        sec = secure_local_configs(cfg.out / "secure", workers=local_worker_ids(workers, restarts)) if secure else None
         rproc, ep = start_router(ctx, log_dir, config_file=sec.files["router"] if sec else None)
         procs.append(rproc)
         cfg.connect = [ep]
@@ -232,7 +258,7 @@ def run_local(cfg: LearnerConfig, *, workers: int, threads: int = 1, on_learner=
             signal.signal(signal.SIGTERM, lambda *_: learner.stop())
         log.info("local router on %s; %d workers (threads=%d each); logs in %s", ep, workers, threads, log_dir)
         local = LocalWorkers(ctx, workers, ep, log_dir, threads=threads, run_id=cfg.run_id,
-                             zenoh_config=sec.files["worker"] if sec else None, restarts=restarts)
+                             zenoh_configs=sec.worker_files if sec else None, restarts=restarts)
         log.info("worker processes: %s", ", ".join(f"{w} pid {p.pid}" for w, p in zip(local.ids, local.procs)))
 
         def tick() -> None:
