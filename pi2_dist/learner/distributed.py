@@ -186,8 +186,12 @@ class DistributedLearner:
         if bucket is None or not bucket.take():
             self.rejects.add("rate", f"result of {worker} beyond its tickets and {RESULT_RATE:g}/s", "result")
             return
+        payload = sample.payload
+        if len(payload) > codec.MAX_MESSAGE_BYTES:  # told from its length, without copying it out
+            self.rejects.add("size", f"result of {len(payload)} bytes exceeds {codec.MAX_MESSAGE_BYTES}", "result")
+            return
         try:
-            msg = codec.decode(sample.payload.to_bytes(), (codec.Result, codec.Decline))
+            msg = codec.decode(payload.to_bytes(), (codec.Result, codec.Decline))
         except codec.CodecError as e:
             self.rejects.add(e.reason, e.detail, f"result on {printable(key)}")
             return
