@@ -72,3 +72,44 @@ def test_a_lie_found_only_later_rolls_back_and_replays_to_the_honest_curve(tmp_p
         assert checkpoint_meta(lr.cfg.out)["rollbacks"] == 1
     finally:
         f.close()
+
+
+def test_with_a_stolen_worker_credential_a_secured_run_keeps_the_honest_curve(tmp_path):
+    """Secured network (TLS, user/password, per-worker ACL), real certificates. The holder of worker
+    ``thief``'s credential runs a worker that lies about its own rollouts, and at the same time poses as
+    ``w0`` (tokens under w0's id, withdrawn and re-declared; forged results on w0's key and ghosts'):
+    the router drops everything under other ids, the lies are found and the thief is quarantined, w0
+    never leaves, and the curve is the in-process one bit for bit."""
+    import shutil
+
+    if shutil.which("openssl") is None:
+        pytest.fail("openssl is needed for the certificates (apt-get install openssl)")
+    from pi2_dist.service.secure import secure_local_configs
+
+    sec = secure_local_configs(tmp_path / "secure", workers=("w0", "w1", "thief"))
+    f = Fleet(tmp_path)
+    try:
+        f.start("router", "router", "--config", str(sec.files["router"]))
+        for n in ("w0", "w1"):
+            f.start(n, "worker", "--config", str(sec.worker_files[n]), "--connect", sec.endpoint, "--id", n)
+        f.spawn("liar", [*LIAR, "0", "1.0", "--", "--config", str(sec.worker_files["thief"]), "--connect",
+                         sec.endpoint, "--id", "thief"])
+        f.workers_up("w0", "w1", "liar")
+        run, out = "stolen", tmp_path / "run"
+        f.spawn("forger", [sys.executable, "-m", "support.forger", str(sec.worker_files["thief"]), run, "w0", "6"])
+        wait_for(lambda: "up:" in f.log("forger"), 30, "the forger's session")
+        f.learner("learner", sec.endpoint, out, task=KIN, updates=30, rollouts=6, seed=21,
+                  extra=("--config", str(sec.files["learner"]), "--run-id", run, "--deadline", "2"))
+        assert f.wait("learner", 120) == 0, f.log("learner")[-3000:]
+        f.wait("forger", 60)
+        log = f.log("learner")
+        sent = int(f.log("forger").split("sent ")[1].split()[0])
+        assert sent > 100  # the forger did put its results (the router dropped them)
+        assert "worker thief quarantined for the run" in log and "LIE update 0" in f.log("liar")
+        assert "worker w0 left" not in log and "ghost" not in log
+        dropped = log.rsplit("dropped ", 1)[1]
+        for reason in ("member", "foreign", "token", "conflict", "unknown_ticket", "wrong_worker"):
+            assert reason not in dropped, dropped  # nothing under another id reached the learner
+        assert audit(out, KIN, 30, 6, 21)["identical"]
+    finally:
+        f.close()
