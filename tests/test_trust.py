@@ -44,13 +44,15 @@ def test_a_worker_lying_from_its_first_rollout_is_quarantined_in_probation(tmp_p
         f.close()
 
 
-def test_a_lie_found_only_later_rolls_back_and_replays_to_the_honest_curve(tmp_path):
-    """Checks are off (rate 0) until update 7, so the liar's lies from update 3 on are applied; at
-    update 7 every rollout is checked, the liar is caught, and the learner goes back to the first
-    update it delivered an unchecked row to and runs the rest again."""
+@pytest.mark.parametrize("liar_from,switch", [(3, 6), (11, 10)], ids=["mid-run", "last-update"])
+def test_a_lie_found_only_later_rolls_back_and_replays_to_the_honest_curve(tmp_path, liar_from, switch):
+    """Sampling is off (rate 0) until update ``switch``, so the liar's lies from update ``liar_from`` on are
+    applied; then every rollout is checked (while later updates run), the liar is caught, and the
+    learner goes back to the first update it delivered an unchecked row to and runs the rest again —
+    also when the lie is in the last update with noise and is found only after it was applied."""
     from pi2_dist.learner.distributed import LearnerConfig, prepare
 
-    f, ep = _fleet(tmp_path, liar_from=3)
+    f, ep = _fleet(tmp_path, liar_from=liar_from)
     try:
         U, K, seed, reuse = 12, 6, 21, 2
         lr = prepare(LearnerConfig(task=KIN, updates=U, rollouts=K, seed=seed, out=tmp_path / "run", connect=[ep],
@@ -59,13 +61,13 @@ def test_a_lie_found_only_later_rolls_back_and_replays_to_the_honest_curve(tmp_p
 
         def on_update(row, learner):
             seen.append(row.update)
-            if row.update >= 6:
+            if row.update >= switch:
                 learner.verifier.rate = 1.0
 
         lr.run(on_update=on_update, wait_workers=3)
-        assert "LIE update 3" in f.log("liar")
+        assert f"LIE update {liar_from}" in f.log("liar")
         assert lr.verifier.quarantined("liar") and lr.rollbacks == 1
-        assert any(seen.count(u) == 2 for u in range(1, 8))  # updates were applied twice: once voided
+        assert any(seen.count(u) == 2 for u in range(1, U + 1))  # updates were applied twice: once voided
         want, _ = reference(KIN, U, K, seed, reuse)
         assert np.array_equal(np.array([r.cost for r in lr.opt.curve]), np.array(want))
         assert np.array_equal(np.array(costs(lr.cfg.out)), np.array(want))  # and so does curve.csv

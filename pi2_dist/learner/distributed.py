@@ -141,6 +141,8 @@ class DistributedLearner:
         self.waiting: list[Check] = []  # checks not yet given to anyone
         self.verified: dict[int, bool] = {}  # accepted rollouts of the open update -> confirmed
         self.history: list[_Applied] = []  # the updates applied since this learner started
+        self._record: dict[int, _Applied] = {}  # the same, by update
+        self._applied = opt.update_index - 1  # the newest update applied
         self._base_state: dict | None = None  # the optimizer's state when this learner started
         self._good_state: dict | None = None  # its state before the newest tell (restored if that is poisoned)
         self._rollback_to: int | None = None
@@ -444,16 +446,21 @@ class DistributedLearner:
 
     # --- verification ----------------------------------------------------------------------------
     def _accepted(self, r, now: float) -> None:
-        """A result counted for the open update: which of its rollouts must be recomputed first."""
+        """A result counted for the open update: which of its rollouts are recomputed. A worker on
+        probation's are checked before the update is applied; a trusted worker's sample is checked
+        while the next updates run (a lie found then rolls the run back to the update it entered)."""
         w = self.sched.workers.get(r.worker)
+        sync = not self.verifier.trusted(r.worker)
         pick = self.verifier.select(r.worker, w.caps.kind if w is not None else "sim", r.indices)
         for i in r.indices:
             self.verified[i] = w is not None and w.caps.kind == "robot"  # robots: trusted by identity
         if pick:
-            self.waiting.append(Check(self.sched.update, pick, r.worker, now))
+            self.waiting.append(Check(self.sched.update, pick, r.worker, now, [self.sched.done[i] for i in pick],
+                                      self._batch, self._job_digest, sync))
 
     def _checked(self) -> bool:
-        return not self.waiting and not self.checks
+        """No check the open update waits for is outstanding."""
+        return not any(c.sync for c in self.waiting) and not any(c.sync for c in self.checks.values())
 
     def _serve_checks(self, now: float) -> None:
         """Give waiting checks to idle trusted workers, or recompute them here when no other trusted
@@ -500,21 +507,33 @@ class DistributedLearner:
         self.checks[c.ticket] = c
         self._credit(c.checker)
         a = codec.Assign(self.run_id, self.epoch, c.update, c.checker, c.ticket, c.indices,
-                         min(c.deadline - now, codec.MAX_DEADLINE), self._job_digest)
+                         min(c.deadline - now, codec.MAX_DEADLINE), c.job)
         self._put(keys.assign(self.run_id, c.checker), codec.encode(a))
 
+    def _verified_of(self, update: int) -> dict[int, bool] | None:
+        """Where the confirmations of ``update``'s rows are kept: the open update's, or the record of
+        an applied one (None: it was rolled back)."""
+        if update == self.sched.update and self._applied < update:
+            return self.verified
+        h = self._record.get(update)
+        return h.verified if h is not None else None
+
     def _original(self, c: Check):
-        """The rows under check as arrays, or None when they are no longer accepted."""
-        rows = [self.sched.done.get(i) for i in c.indices]
-        if any(r is None or r.worker != c.original for r in rows):
+        """The rows under check as arrays, or None when they no longer count (revoked, rolled back)."""
+        if c.update == self.sched.update and self._applied < c.update:
+            live = [self.sched.done.get(i) for i in c.indices]
+        else:
+            h = self._record.get(c.update)
+            live = [h.row(i) if h is not None else None for i in c.indices]
+        if any(a is not b for a, b in zip(live, c.rows)):
             return None
+        rows = c.rows
         names = sorted(rows[0].metrics)
         return (np.stack([r.q for r in rows]), np.array([r.phi for r in rows]), [r.status for r in rows],
                 {m: np.array([r.metrics.get(m, np.nan) for r in rows]) for m in names})
 
-    def _recompute(self, indices) -> tuple:
-        """The rollouts computed here, through the function a worker reports them with."""
-        b = self._batch
+    def _recompute(self, indices, b) -> tuple:
+        """The rollouts of batch ``b`` computed here, through the function a worker reports them with."""
         q, phi, status, _, metrics = report_rollouts(
             self.task, run_seed=b.run_seed, update=b.update, theta=b.theta, sigma=b.sigma, noise_mode=b.noise_mode,
             indices=list(indices), cov_factor=b.cov_factor, explicit=b.explicit,
@@ -528,7 +547,7 @@ class DistributedLearner:
             return
         if why:
             log.info("%s; the learner recomputes it", why)
-        truth = self._recompute(c.indices)
+        truth = self._recompute(c.indices, c.batch)
         self.verifier.stats["checked"] += len(c.indices)
         if same_rows(*orig, *truth):
             self._confirm(c)
@@ -556,7 +575,7 @@ class DistributedLearner:
             return
         # they disagree: the learner's own recomputation decides who computed the rollouts wrong
         self.verifier.stats["mismatches"] += 1
-        truth = self._recompute(c.indices)
+        truth = self._recompute(c.indices, c.batch)
         what = f"rollouts {list(c.indices)} of update {c.update}"
         if not same_rows(*theirs, *truth):
             self._quarantine(c.checker, f"its check of {what} differs from the learner's recomputation")
@@ -566,8 +585,11 @@ class DistributedLearner:
             self._quarantine(c.original, f"its {what} differ from their recomputation")
 
     def _confirm(self, c: Check) -> None:
+        verified = self._verified_of(c.update)
+        if verified is None:
+            return
         for i in c.indices:
-            self.verified[i] = True
+            verified[i] = True
         if self.verifier.confirm(c.original, len(c.indices)):
             log.info("worker %s is trusted: %d of its rollouts matched their recomputation", c.original,
                      self.verifier.standing[c.original].confirmed)
@@ -578,7 +600,9 @@ class DistributedLearner:
         if not self.verifier.quarantine(name, why):
             return
         log.warning("worker %s quarantined for the run at update %d: %s", name, self.sched.update, why)
-        bad = [i for i, r in self.sched.done.items() if r.worker == name and not self.verified.get(i, False)]
+        is_open = self._applied < self.sched.update  # (after the last update: nothing open to revoke)
+        bad = [i for i, r in self.sched.done.items()
+               if is_open and r.worker == name and not self.verified.get(i, False)]
         if name in self._tokens:
             self._member_down(name, "is out (quarantined)")
         else:
@@ -628,6 +652,24 @@ class DistributedLearner:
             if self._prefetch_due and self.sched.done:  # a worker is done: its core is free
                 self._prefetch()
 
+    def _settled(self, on_tick, writer) -> bool:
+        """After the last update: wait for the checks still out (a lie they find rolls the run back,
+        and then it is not over: False)."""
+        while self.waiting or self.checks:
+            if self._rollback_to is not None:
+                break
+            if self._stop:
+                raise Interrupted()
+            self._serve_checks(time.monotonic())
+            if on_tick is not None:
+                on_tick()
+            if self.waiting or self.checks:
+                self._drain(0.05)
+        if self._rollback_to is None:
+            return True
+        self._roll_back(self._rollback_to, writer)
+        return False
+
     def _drain(self, timeout: float) -> None:
         """Handle what arrived: membership first (a result needs its worker known), then queries and
         results; wait up to ``timeout`` s for the first event when none is there."""
@@ -657,7 +699,11 @@ class DistributedLearner:
                 log.warning("update %d rollout %d %s by %s (left out of the update): %s", b.update, i, r.status,
                             r.worker, printable(r.reason, 300) or "no reason given")
         row = self._apply(b, rows)
-        self.history.append(_Applied(b.update, _fingerprint(b), rows, dict(self.verified)))
+        h = _Applied(b.update, _fingerprint(b), rows, dict(self.verified))
+        self.history.append(h)
+        self._record[b.update] = h
+        self._applied = b.update
+        self.verified = h.verified  # confirmations arriving later go to the record
         self.rollouts_run += sum(1 for i, _ in rows if i != EVAL_INDEX)
         return row, rows
 
@@ -697,6 +743,8 @@ class DistributedLearner:
                                    f"{b.update}): the optimizer is not deterministic")
             self._apply(b, h.rows)
         self.history = keep
+        self._record = {h.update: h for h in keep}
+        self._applied = to - 1
         self._known = again
         for u in [u for u in self.extra if u >= to]:
             del self.extra[u]
@@ -847,7 +895,14 @@ class DistributedLearner:
             self._wait_workers(wait_workers, wait_timeout, wait_check)
             self._base_state = _copy(self.opt.state())
             told = None  # the previous update's row: its bookkeeping waits until the next job is out
-            while not self.opt.done:
+            while True:
+                if self.opt.done:  # the last update is applied: its bookkeeping, then the checks still out
+                    if told is not None:
+                        self._after_update(writer, told, on_update)
+                        told = None
+                    if self._settled(on_tick, writer):
+                        break
+                    continue  # a lie found: rolled back, the run goes on
                 t0 = time.monotonic()
                 b = self.opt.ask()
                 _check_batch(b)
@@ -873,8 +928,6 @@ class DistributedLearner:
                 self._queue_rollouts(b.update, rows)
                 self._unsent = self._snapshot()  # the state before the next ask
                 told = row
-            if told is not None:
-                self._after_update(writer, told, on_update)
             writer.flush()
             final = self._batch.theta if self._batch is not None else getattr(self.opt, "theta", None)
             if final is not None:
@@ -915,6 +968,9 @@ class _Applied:
 
     def unconfirmed_from(self, worker: str) -> bool:
         return any(r.worker == worker and not self.verified.get(i, False) for i, r in self.rows)
+
+    def row(self, index: int) -> Row | None:
+        return next((r for i, r in self.rows if i == index), None)
 
 
 class _Bucket:

@@ -54,6 +54,10 @@ class Check:
     indices: tuple[int, ...]
     original: str  # the worker whose rows are checked
     since: float  # when the check was created
+    rows: list = field(default_factory=list)  # the accepted rows under check, in ``indices`` order
+    batch: object = None  # the optimizer batch they belong to (what a recomputation runs)
+    job: str = ""  # digest of that update's job message (what the check's assignment names)
+    sync: bool = True  # the update waits for it (probation); else it is settled while later updates run
     checker: str | None = None  # the worker recomputing them (None: not yet given to anyone)
     ticket: int = 0  # the check's own ticket, once given to a worker
     deadline: float = math.inf

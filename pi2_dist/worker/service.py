@@ -211,8 +211,11 @@ class Worker:
         return job
 
     def _stale(self, a: codec.Assign) -> bool:
+        """An assignment of an update older than the newest this worker ran in its ``(run, epoch)`` whose
+        job is no longer cached: the learner has moved on. (One whose job is still cached is run: the
+        learner may be checking a result of an update it has applied.)"""
         with self._lock:
-            return self._latest.get((a.run, a.epoch), -1) > a.update
+            return self._latest.get((a.run, a.epoch), -1) > a.update and a.job not in self._jobs
 
     def _task(self, name: str) -> Task:
         if name not in self._built:
