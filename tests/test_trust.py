@@ -92,8 +92,9 @@ def test_with_a_stolen_worker_credential_a_secured_run_keeps_the_honest_curve(tm
     f = Fleet(tmp_path)
     try:
         f.start("router", "router", "--config", str(sec.files["router"]))
-        for n in ("w0", "w1"):
-            f.start(n, "worker", "--config", str(sec.worker_files[n]), "--connect", sec.endpoint, "--id", n)
+        for n in ("w0", "w1"):  # (a little slower than the liar: its tickets are not all won by backups)
+            f.start(n, "worker", "--config", str(sec.worker_files[n]), "--connect", sec.endpoint, "--id", n,
+                    "--delay", "0.02")
         f.spawn("liar", [*LIAR, "0", "1.0", "--", "--config", str(sec.worker_files["thief"]), "--connect",
                          sec.endpoint, "--id", "thief"])
         f.workers_up("w0", "w1", "liar")
@@ -101,7 +102,7 @@ def test_with_a_stolen_worker_credential_a_secured_run_keeps_the_honest_curve(tm
         f.spawn("forger", [sys.executable, "-m", "support.forger", str(sec.worker_files["thief"]), run, "w0", "6"])
         wait_for(lambda: "up:" in f.log("forger"), 30, "the forger's session")
         f.learner("learner", sec.endpoint, out, task=KIN, updates=30, rollouts=6, seed=21,
-                  extra=("--config", str(sec.files["learner"]), "--run-id", run, "--deadline", "2"))
+                  extra=("--config", str(sec.files["learner"]), "--run-id", run, "--deadline", "2", "--reuse", "0"))
         assert f.wait("learner", 120) == 0, f.log("learner")[-3000:]
         f.wait("forger", 60)
         log = f.log("learner")
@@ -112,6 +113,6 @@ def test_with_a_stolen_worker_credential_a_secured_run_keeps_the_honest_curve(tm
         dropped = log.rsplit("dropped ", 1)[1]
         for reason in ("member", "foreign", "token", "conflict", "unknown_ticket", "wrong_worker"):
             assert reason not in dropped, dropped  # nothing under another id reached the learner
-        assert audit(out, KIN, 30, 6, 21)["identical"]
+        assert audit(out, KIN, 30, 6, 21, 0)["identical"]
     finally:
         f.close()

@@ -54,7 +54,8 @@ CHECKPOINT_EVERY = 0.5  # seconds between checkpoint writes (each holds the newe
 EVENTS_MAX = 8192  # queued results and declines (Zenoh callbacks never block: beyond it they are refused)
 CONTROL_MAX = 65536  # queued liveliness events
 PARAMS_MAX = 64  # queued params queries (beyond it a query is answered "busy" at once)
-MAX_WORKERS = 1024  # members the learner keeps (a never-delivering one makes room for a newcomer)
+MAX_WORKERS = 1024  # members the learner keeps; beyond, tokens wait (PARKED_MAX) for a seat
+PARKED_MAX = 16384  # tokens waiting for a member's seat (beyond: refused, counted "members")
 CONCURRENCY_CAP = 1024  # advertised concurrency is read as at most this
 RESULT_RATE = 50.0  # results per second a member may send beyond one per ticket it was given
 RESULT_BURST = 64.0
@@ -131,7 +132,8 @@ class DistributedLearner:
         self.run_id = keys.check_name("run id", cfg.run_id)
         self.epoch = secrets.token_hex(8)  # this learner incarnation; results of an older one are foreign
         self.sched = Scheduler(task.name, task.layout.n_steps, deadline_min=cfg.deadline,
-                               robot_time=2.0 * task.layout.duration + 1.0, max_share=cfg.max_share)
+                               robot_time=2.0 * task.layout.duration + 1.0, max_share=cfg.max_share,
+                               guard_newcomers=True)
         self.rejects = codec.Rejects(log)
         self.events: queue.Queue = queue.Queue(maxsize=EVENTS_MAX)  # results, declines
         self.control: queue.Queue = queue.Queue(maxsize=CONTROL_MAX)  # liveliness
@@ -148,10 +150,13 @@ class DistributedLearner:
         self._rollback_to: int | None = None
         self._known: _Applied | None = None  # the applied update to run again after a rollback
         self._tokens: dict[str, str] = {}  # member -> the liveliness key it joined with
+        self._parked: dict[str, tuple[keys.Capabilities, str]] = {}  # waiting for a seat, oldest first
         self._members: frozenset[str] = frozenset()  # read by the Zenoh result callback
+        self._outcasts: frozenset[str] = frozenset()  # quarantined ids (the same)
         self._buckets: dict[str, _Bucket] = {}
         self._params_served: Counter[tuple[str, int]] = Counter()  # (worker, rollout) -> θ+ε served
         self._joins = 0
+        self._last_seat = 0.0
         self.session: zenoh.Session | None = None
         self._job_bytes: bytes | None = None
         self._pubs: dict[str, zenoh.Publisher] = {}
@@ -174,6 +179,7 @@ class DistributedLearner:
         self.rollouts_run = int(meta.get("rollouts_run", 0))
         self.rollbacks = int(meta.get("rollbacks", 0))
         self.verifier.load_meta(meta.get("verify", {}))
+        self._outcasts = frozenset(self.verifier.quarantined_workers())
         self.t_start = time.monotonic()
         self.last_warn = 0.0
 
@@ -182,7 +188,10 @@ class DistributedLearner:
         key = str(sample.key_expr)
         worker = key.rsplit("/", 1)[-1]
         if worker not in self._members:  # before decoding: a flood from ids without a token costs nothing
-            self.rejects.add("member", f"result on {printable(key)} from a worker without a token", "result")
+            if worker in self._outcasts:
+                self.rejects.add("quarantined", f"result of quarantined worker {worker}", "result")
+            else:
+                self.rejects.add("member", f"result on {printable(key)} from a worker without a token", "result")
             return
         bucket = self._buckets.get(worker)
         if bucket is None or not bucket.take():
@@ -371,6 +380,9 @@ class DistributedLearner:
             self._member_up(*obj)
         elif kind == "down":
             caps, key = obj
+            if self._parked.get(caps.worker, (None, None))[1] == key:
+                del self._parked[caps.worker]
+                return
             if self._tokens.get(caps.worker) != key:
                 return  # not the token it joined with (someone else's token naming it): it stays
             if self._still_alive(key):
@@ -394,10 +406,14 @@ class DistributedLearner:
             if known != key:  # one token per member: a second one must not change what it serves
                 self.rejects.add("token", f"a second token for worker {name} ({printable(key)})", "liveliness")
             return
-        if len(self._tokens) >= self.cfg.max_workers and not self._make_room():
-            self.rejects.add("members", f"{len(self._tokens)} members already; token {printable(key)} ignored",
-                             "liveliness")
+        if len(self._tokens) >= self.cfg.max_workers and (self._parked or not self._make_room()):
+            if name not in self._parked and len(self._parked) < PARKED_MAX:
+                self._parked[name] = (caps, key)  # it joins when a seat frees up
+            else:
+                self.rejects.add("members", f"{len(self._tokens)} members and {len(self._parked)} waiting; "
+                                 f"token {printable(key)} ignored", "liveliness")
             return
+        self._parked.pop(name, None)
         caps = dataclasses.replace(caps, concurrency=min(caps.concurrency, CONCURRENCY_CAP))
         self._tokens[name] = key
         self._buckets[name] = _Bucket(RESULT_RATE, RESULT_BURST)
@@ -421,14 +437,23 @@ class DistributedLearner:
             return False
 
     def _make_room(self) -> bool:
-        """At the member cap: forget the longest-known member that never delivered and holds no work."""
+        """At the member cap: forget a member that was given work and never delivered any (it missed a
+        deadline or lost to a backup) and holds none now. A member that has not had work yet keeps its
+        seat (an honest worker that has just joined must not lose it to a flood of tokens)."""
         for name in self._tokens:
             w = self.sched.workers.get(name)
-            if w is not None and w.rollouts == 0 and not self.sched.inflight(name) \
+            if w is not None and w.rollouts == 0 and w.penalty > 0 and not self.sched.inflight(name) \
                     and not any(c.checker == name for c in self.checks.values()):
                 self._member_down(name, "was dropped (never delivered; the member cap is reached)", quiet=True)
                 return True
         return False
+
+    def _seat_parked(self) -> None:
+        """Give free or freeable seats to the tokens waiting longest (every second while any wait)."""
+        while self._parked and (len(self._tokens) < self.cfg.max_workers or self._make_room()):
+            name = next(iter(self._parked))
+            caps, key = self._parked.pop(name)
+            self._member_up(caps, key)
 
     def _member_down(self, name: str, what: str, *, quiet: bool = False) -> None:
         self._tokens.pop(name, None)
@@ -600,6 +625,7 @@ class DistributedLearner:
         if not self.verifier.quarantine(name, why):
             return
         log.warning("worker %s quarantined for the run at update %d: %s", name, self.sched.update, why)
+        self._outcasts = frozenset(self.verifier.quarantined_workers())
         is_open = self._applied < self.sched.update  # (after the last update: nothing open to revoke)
         bad = [i for i, r in self.sched.done.items()
                if is_open and r.worker == name and not self.verified.get(i, False)]
@@ -621,6 +647,13 @@ class DistributedLearner:
         if first is not None and (self._rollback_to is None or first < self._rollback_to):
             self._rollback_to = first
 
+    def _housekeeping(self, now: float) -> None:
+        """Once a second while tokens wait for a member's seat: seat them; and the idle warning."""
+        if self._parked and now - self._last_seat > 1.0:
+            self._last_seat = now
+            self._seat_parked()
+        self._warn_idle(now)
+
     def _warn_idle(self, now: float) -> None:
         if now - self.last_warn > 15.0 and self.sched.pending and self.sched.eligible_count() == 0:  # O(W) last
             if self.last_warn == 0.0 and now - self.t_start < 1.0:
@@ -641,7 +674,7 @@ class DistributedLearner:
                             t.worker, len(t.indices), self.sched.update)
             self._send_assignments(self.sched.assign(now), now)
             self._serve_checks(now)
-            self._warn_idle(now)
+            self._housekeeping(now)
             if on_tick is not None:
                 on_tick()
             if self.sched.complete and self._checked():
@@ -893,6 +926,9 @@ class DistributedLearner:
             log.info("learner %s: %s, %s, U=%d K=%d seed=%d on %s", self.run_id, self.task.name, cfg.algo, cfg.updates,
                      cfg.rollouts, cfg.seed, ", ".join(cfg.connect))
             self._wait_workers(wait_workers, wait_timeout, wait_check)
+            t_known = time.monotonic() + 0.5  # the tokens already on the network, before the first job
+            while not self.sched.workers and time.monotonic() < t_known and not self._stop:
+                self._drain(0.02)
             self._base_state = _copy(self.opt.state())
             told = None  # the previous update's row: its bookkeeping waits until the next job is out
             while True:

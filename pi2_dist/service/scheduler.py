@@ -135,10 +135,16 @@ class Scheduler:
         rollout_time: expected seconds per rollout before any is measured (robots: the movement).
         max_share: no worker holds (in flight plus done) more than this fraction of an update's
             rollouts while another worker could take them (1.0: no cap).
+        guard_newcomers: a worker that has not delivered a rollout yet is a newcomer: while workers
+            that have are at hand, at most as many newcomers as them get tickets at once, after them,
+            and a newcomer's tickets are suspects (backed up on an idle proven worker once nothing is
+            pending) — so tokens that never deliver cost backups, not deadlines.
     """
 
     def __init__(self, task: str, n_steps: int, *, deadline_min: float = 5.0, slack: float = 4.0,
-                 rollout_time: float = 0.01, robot_time: float = 0.0, max_share: float = 1.0) -> None:
+                 rollout_time: float = 0.01, robot_time: float = 0.0, max_share: float = 1.0,
+                 guard_newcomers: bool = False) -> None:
+        self.guard_newcomers = bool(guard_newcomers)
         if not 0.0 < max_share <= 1.0:
             raise ValueError(f"max_share must be in (0, 1], got {max_share}")
         self.max_share = float(max_share)
@@ -279,7 +285,7 @@ class Scheduler:
             else:
                 cover.add(tid)
         heapq.heappush(self._deadlines, (t.deadline, tid))
-        if backup_of is None and name in self._penalized:
+        if backup_of is None and (name in self._penalized or (self.guard_newcomers and w.rollouts == 0)):
             self._suspects.add(tid)
         return t
 
@@ -332,11 +338,19 @@ class Scheduler:
         if not fresh and any(self._eligible(w) and self._usable(w, now) for w in workers.values()):
             return []
         cands = fresh or cands
+        if self.guard_newcomers:
+            proven = [w for w in cands if w.rollouts > 0]
+            if proven:
+                fresh_ones = sorted((w for w in cands if w.rollouts == 0), key=lambda w: w.caps.worker)
+                cands = proven + fresh_ones[:len(proven)]
         if not cands:
             return []
         inflight = self._inflight
         free = {w.caps.worker: w.caps.concurrency - inflight.get(w.caps.worker, 0) for w in cands}
-        cands.sort(key=lambda w: (inflight.get(w.caps.worker, 0), w.caps.worker))
+        if self.guard_newcomers:  # proven workers first: the even split's rounding favours them
+            cands.sort(key=lambda w: (w.rollouts == 0, w.penalty > 0, inflight.get(w.caps.worker, 0), w.caps.worker))
+        else:
+            cands.sort(key=lambda w: (inflight.get(w.caps.worker, 0), w.caps.worker))
         cap = math.ceil(self.max_share * len(self.order)) if len(cands) > 1 else len(self.order)
         shares = self._shares(cands, free, cap)
         if not any(shares):  # every candidate holds its share already: the cap yields rather than stall
@@ -379,6 +393,11 @@ class Scheduler:
         idle = sorted((w for w in self.workers.values()
                        if self._eligible(w) and w.caps.concurrency > 0 and w.caps.worker not in self._inflight
                        and not w.stalled and w.penalty == 0), key=lambda w: w.caps.worker)
+        if self.guard_newcomers:
+            if any(w.rollouts > 0 for w in self.workers.values()):
+                idle = [w for w in idle if w.rollouts > 0]  # newcomers back up others only while none delivered
+            else:
+                return self._probe(suspects, idle, now)
         out = []
         for t in sorted(suspects, key=lambda t: t.ticket):
             w = next((w for w in idle if w.caps.concurrency >= len(t.indices)), None)
@@ -389,6 +408,22 @@ class Scheduler:
             self._suspects.discard(t.ticket)
             self.stats.backups += 1
             out.append(self._issue(w, t.indices, now, backup_of=t.ticket))
+        return out
+
+    def _probe(self, suspects: list[Ticket], idle: list[WorkerState], now: float) -> list[Ticket]:
+        """No worker has delivered yet (``guard_newcomers``): every idle one gets a copy of a suspect ticket,
+        round robin, so the first that delivers — whichever of possibly many tokens it is — ends the wait;
+        the other copies are voided when it does."""
+        out = []
+        tickets = sorted(suspects, key=lambda t: t.ticket)
+        for k, w in enumerate(idle):
+            t = tickets[k % len(tickets)]
+            if w.caps.concurrency >= len(t.indices):
+                self.stats.backups += 1
+                out.append(self._issue(w, t.indices, now, backup_of=t.ticket))
+        for t in tickets[:len(idle)]:
+            t.backed = True
+            self._suspects.discard(t.ticket)
         return out
 
     # --- voiding ---------------------------------------------------------------------------------------
@@ -500,7 +535,10 @@ class Scheduler:
         if w is not None:
             if t.backup_of is None and w.penalty:
                 w.penalty = 0  # on time with its own ticket: trusted again
+            first = w.rollouts == 0
             w.rollouts += len(t.indices)
+            if first and self.guard_newcomers and not w.penalty:  # no longer a newcomer: not a suspect
+                self._suspects.difference_update(self._by_worker.get(r.worker, ()))
         return None
 
     def rows(self) -> list[tuple[int, Row]]:
