@@ -356,67 +356,26 @@ def test_a_foreign_robot_style_worker_without_pi2_dist_completes_updates(fleet, 
 
 # --- ROS 2 through Zenoh -------------------------------------------------------------------------------
 ROS2_STANDIN = r"""
-# A stand-in for a ROS 2 arm on rmw_zenoh: the MuJoCo via-point arm (2 links) behind a trajectory
-# controller, speaking the rmw_zenoh layout (graph liveliness tokens, topic keys with type hashes, CDR,
-# attachments). Not ROS 2 itself: it is what the Ros2Arm driver is tested against here.
-import sys, threading, time
-import mujoco, numpy as np, zenoh
-from pi2_dist.robot import ros2
-from tasks import planar_arm
-
-EP = sys.argv[1]
-conf = zenoh.Config()
-conf.insert_json5("mode", '"client"'); conf.insert_json5("connect/endpoints", f'["{EP}"]')
-conf.insert_json5("scouting/multicast/enabled", "false")
-s = zenoh.open(conf)
-zid = str(s.info.zid())
-H_CMD, H_ST = "RIHS01_" + "ab" * 32, "RIHS01_" + "cd" * 32
-CMD, ST, QOS = "/arm/joint_trajectory", "/joint_states", "::,10:,:,:,,"
-toks = [s.liveliness().declare_token(k) for k in (
-    f"@ros2_lv/0/{zid}/0/0/NN/%/%/arm_standin",
-    f"@ros2_lv/0/{zid}/0/10/MS/%/%/arm_standin/{ros2.mangle(CMD)}/{ros2.dds_type_name(ros2.TRAJECTORY_TYPE)}/{H_CMD}/{QOS}",
-    f"@ros2_lv/0/{zid}/0/11/MP/%/%/arm_standin/{ros2.mangle(ST)}/{ros2.dds_type_name(ros2.JOINT_STATE_TYPE)}/{H_ST}/{QOS}")]
-m = planar_arm.load(2); d = mujoco.MjData(m); h = m.opt.timestep
-lock = threading.Lock()
-plan = {"t0": time.monotonic(), "q0": d.qpos.copy(), "times": np.array([0.0]), "q": d.qpos.copy()[None]}
-
-def on_cmd(sample):
-    tr = ros2.msg("JointTrajectory").deserialize(sample.payload.to_bytes())
-    assert sample.attachment is not None
-    times = np.array([p.time_from_start.sec + 1e-9 * p.time_from_start.nanosec for p in tr.points])
-    q = np.array([list(p.positions) for p in tr.points])
-    with lock:
-        plan.update(t0=time.monotonic(), q0=d.ctrl.copy(), times=times, q=q)
-    print("trajectory", len(times), "points", flush=True)
-
-sub = s.declare_subscriber(ros2.topic_key(0, CMD, ros2.TRAJECTORY_TYPE, H_CMD), on_cmd)
-state_key = ros2.topic_key(0, ST, ros2.JOINT_STATE_TYPE, H_ST)
-JS, HD, TM = ros2.msg("JointState"), ros2.msg("Header"), ros2.msg("Time")
-print("up", flush=True)
-tick, seq = time.monotonic(), 0
-while True:
-    for _ in range(5):
-        with lock:
-            tau = time.monotonic() - plan["t0"]
-            ts, q, q0 = np.concatenate([[0.0], plan["times"]]), np.vstack([plan["q0"], plan["q"]]), None
-        d.ctrl[:] = [np.interp(tau, ts, q[:, j]) for j in range(2)]
-        mujoco.mj_step(m, d)
-    now = time.time()
-    msg = JS(HD(TM(int(now), int((now % 1) * 1e9)), ""), ["joint_1", "joint_2"], list(d.qpos), list(d.qvel), [])
-    seq += 1
-    s.put(state_key, msg.serialize(), attachment=ros2.attachment(seq, b"s" * 16))
-    tick += 5 * h
-    time.sleep(max(0.0, tick - time.monotonic()))
+# A stand-in for a ROS 2 arm on rmw_zenoh (tests/support/ros2_standin.py): the MuJoCo via-point arm (2 links)
+# behind a trajectory controller, in rmw_zenoh's layout (graph tokens, topic keys with type hashes, CDR,
+# attachments). It reads every command as rmw_zenoh's subscription does (tests/support/ros2_upstream.py) and
+# rejects what rmw_zenoh could not read, so the test sees the driver's attachments, tokens and GIDs themselves.
+import sys
+from support.ros2_standin import main
+main(sys.argv[1:])
 """
 
 
 def test_a_ros2_style_arm_over_rmw_zenoh_keys(fleet, tmp_path):
     pytest.importorskip("pycdr2")
+    import json
+
+    from support import ros2_upstream as up
+
     ep = fleet.router()
     (tmp_path / "ros2_standin.py").write_text(ROS2_STANDIN)
-    log = open(tmp_path / "standin.log", "w")
-    fleet.procs["standin"] = subprocess.Popen([sys.executable, str(tmp_path / "ros2_standin.py"), ep], stdout=log,
-                                              stderr=subprocess.STDOUT, env={**os.environ, "PYTHONUNBUFFERED": "1"})
+    events = tmp_path / "standin.jsonl"
+    fleet.spawn("standin", [sys.executable, str(tmp_path / "ros2_standin.py"), ep, "--events", str(events)])
     wait_for(lambda: "up" in fleet.log("standin"), 30, "the stand-in arm")
     os.environ["PI2_ROS2_CONNECT"] = ep  # the driver joins the robot's router (here the same one)
     try:
@@ -432,6 +391,21 @@ def test_a_ros2_style_arm_over_rmw_zenoh_keys(fleet, tmp_path):
     assert fleet.log("standin").count("trajectory 50 points") == 4  # one N-point trajectory per rollout
     curve = read_curve(out / "curve.csv")
     assert np.isfinite([r["cost"] for r in curve]).all() and 0.2 < curve[0]["via_error"] < 0.6
+    ev = [json.loads(ln) for ln in events.read_text().splitlines()]
+    assert not [e for e in ev if e["event"] in ("rejected", "bad_token")], ev
+    # the driver is a node of the graph: its NN, MP (command) and MS (joint states) tokens, in rmw_zenoh's layout
+    mine = {e["kind"]: up.parse_entity(e["key"]) for e in ev
+            if e["event"] == "token" and e["node"] == "pi2_robot_worker"}
+    assert sorted(mine) == ["MP", "MS", "NN"]
+    assert (mine["MP"].topic, mine["MP"].type) == ("/arm/joint_trajectory",
+                                                   "trajectory_msgs::msg::dds_::JointTrajectory_")
+    assert (mine["MS"].topic, mine["MS"].type) == ("/joint_states", "sensor_msgs::msg::dds_::JointState_")
+    # every command was decoded as rmw_zenoh decodes it (33-byte attachment), came from the driver's MP token (its
+    # GID is XXH3-128 of that token) and was numbered 1, 2, 3 ... as rmw_zenoh numbers a publisher's messages
+    trajs = [e for e in ev if e["event"] == "trajectory"]
+    assert {e["publisher"] for e in trajs} == {mine["MP"].keyexpr}
+    assert [e["seq"] for e in trajs] == list(range(1, len(trajs) + 1)) and len(trajs) >= 8  # 4 × (home, movement)
+    assert all(abs(e["skew"]) < 5.0 for e in trajs)  # source timestamps: ns since the epoch
 
 
 @pytest.mark.parametrize("args, needle", [
