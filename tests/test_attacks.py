@@ -165,6 +165,7 @@ def test_ghost_workers_forging_costs_are_quarantined_on_probation(fleet):
     meta = checkpoint_meta(hit.out)
     assert sorted(meta["verify"]["quarantined"]) == ["g0", "g1", "g2", "g3"], meta["verify"]
     assert meta["verify"]["mismatches"] >= 4
+    assert meta["rollbacks"] == 0  # caught on probation: none of their rows was ever applied
     print(f"\n[attack] 4 forging ghosts: {rep['answered_zeros']} forged results, quarantined "
           f"{sorted(meta['verify']['quarantined'])}, {meta['rollbacks']} rollbacks; dropped {hit.dropped}")
     _no_crash(fleet)
@@ -187,9 +188,9 @@ def test_two_hundred_silent_ghosts_cost_bounded_time(fleet):
     missed = len(set(re.findall(r"worker (g\d+) missed its deadline", hit.log)))
     ratio = _say("200 silent ghost tokens (--deadline 0.2)", twin, hit, ghosts_that_missed_a_deadline=missed)
     assert missed >= 100
-    # each ghost costs one deadline the first time it is given a rollout (it is not suspect yet, so no backup);
-    # with 2-7 rollouts in the air that is about 200 / 7 deadlines of 0.2 s or more: measured x6-x9 (8-10 s)
-    assert ratio < 40, ratio
+    # before anyone delivered, every idle member gets a copy of a held ticket; afterwards a ghost's tickets are
+    # backed up by the honest workers: measured x1.3-x1.5 (before those rules: x6-x9, and x48 for one of them)
+    assert ratio < 5, ratio
     _no_crash(fleet)
 
 
@@ -363,9 +364,9 @@ def _many_ghosts(fleet, run: str, when: str):
     ratio = _say(f"{MANY} silent ghost tokens ({when}, K=24 reuse 0, --deadline {GHOST_DEADLINE})", twin, hit,
                  join_lines=joins, max_members=members, ghosts_that_missed_a_deadline=missed,
                  tokens_while_learner_ran=rep.get("tokens_while_learner_ran"))
-    # the ghosts that come and go while the tokens are declared each cost a share of a deadline: measured
-    # x20-x26 (18-23 s) on 2 busy cores
-    assert ratio < 60, ratio
+    # the ghosts hold tickets until backups or deadlines free them: measured x5.9-x6.8 mid-run and x9-x12
+    # declared before the learner, on 2 busy cores (x20-x26 mid-run and a stalled run before those rules)
+    assert ratio < 30, ratio
     _no_crash(fleet)
 
 

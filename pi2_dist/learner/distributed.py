@@ -24,6 +24,7 @@ import logging
 import math
 import os
 import queue
+import random
 import secrets
 import threading
 import time
@@ -52,6 +53,7 @@ WAVE_MAX = 16  # at most this many first-wave tickets travel inside the job (els
 CHECKPOINT_EVERY = 0.5  # seconds between checkpoint writes (each holds the newest update; at most this much
 # learning is redone after a crash; a Ctrl-C or the end of the run writes the newest one at once)
 EVENTS_MAX = 8192  # queued results and declines (Zenoh callbacks never block: beyond it they are refused)
+QUEUED_BYTES_MAX = 512 << 20  # and their payload bytes
 CONTROL_MAX = 65536  # queued liveliness events
 PARAMS_MAX = 64  # queued params queries (beyond it a query is answered "busy" at once)
 MAX_WORKERS = 1024  # members the learner keeps; beyond, tokens wait (PARKED_MAX) for a seat
@@ -155,6 +157,9 @@ class DistributedLearner:
         self._outcasts: frozenset[str] = frozenset()  # quarantined ids (the same)
         self._buckets: dict[str, _Bucket] = {}
         self._params_served: Counter[tuple[str, int]] = Counter()  # (worker, rollout) -> θ+ε served
+        self._no_checks: set[str] = set()  # workers that let a check lapse or declined one: not asked again
+        self._pick = random.Random(secrets.randbits(64))  # which idle worker checks (not predictable)
+        self._queued_bytes = 0  # payload bytes of the results waiting in ``events``
         self._joins = 0
         self._last_seat = 0.0
         self.session: zenoh.Session | None = None
@@ -210,8 +215,11 @@ class DistributedLearner:
             self.rejects.add("foreign", f"{msg.TYPE} of run {msg.run} from {msg.worker} on {printable(key)}", "result")
         elif msg.epoch != self.epoch:
             self.rejects.add("foreign", f"{msg.TYPE} for another learner incarnation ({msg.epoch})", "result")
+        elif self._queued_bytes + len(payload) > QUEUED_BYTES_MAX:
+            self.rejects.add("queue_full", f"results waiting hold {self._queued_bytes} bytes", "result")
         else:
-            self._enqueue(self.events, (msg.TYPE, msg), "result")
+            self._queued_bytes += len(payload)
+            self._enqueue(self.events, (msg.TYPE, msg, len(payload)), "result")
 
     def _on_liveliness(self, sample: zenoh.Sample) -> None:
         key = str(sample.key_expr)
@@ -228,6 +236,8 @@ class DistributedLearner:
         try:
             q.put_nowait(item)
         except queue.Full:
+            if q is self.events:
+                self._queued_bytes -= item[2]
             self.rejects.add("queue_full", f"{what} queue holds {q.maxsize} events", what)
 
     def _on_job_query(self, query: zenoh.Query) -> None:
@@ -324,7 +334,8 @@ class DistributedLearner:
     def _held_indices(self, worker: str) -> set[int]:
         """Rollouts of the open update in ``worker``'s active tickets and checks."""
         held = {i for t in self.sched.tickets.values() if t.worker == worker and t.state == "active" for i in t.indices}
-        held.update(i for c in self.checks.values() if c.checker == worker for i in c.indices)
+        held.update(i for c in self.checks.values() if c.checker == worker and c.update == self.sched.update
+                    for i in c.indices)
         return held
 
     def _prefetch(self) -> None:
@@ -493,36 +504,27 @@ class DistributedLearner:
         for tid, c in list(self.checks.items()):
             if now > c.deadline or c.checker not in self.sched.workers:
                 del self.checks[tid]
+                self._no_checks.add(c.checker)  # it is not asked to check again this run
                 self._check_here(c, f"{c.checker} did not answer the check")
-        if not self.waiting:
+        if not self.waiting or self._rollback_to is not None:
             return
+        able = [n for n, w in self.sched.workers.items() if self._checker_ok(n, w)]  # once per call: O(W)
+        busy = {k.checker for k in self.checks.values()}
+        idle = [n for n in able if n not in busy and not self.sched.inflight(n)]
+        self._pick.shuffle(idle)  # a random one: no worker can count on checking a given other
         waiting, self.waiting = self.waiting, []
         for c in waiting:
-            if self._rollback_to is not None:
-                self.waiting.append(c)
-                continue
-            w = self._checker(c)
-            if w is not None:
-                self._give_check(c, w, now)
-            elif now - c.since > self.cfg.deadline or not self._any_checker(c):
+            k = next((k for k, n in enumerate(idle) if n != c.original), None)
+            if k is not None:
+                self._give_check(c, self.sched.workers[idle.pop(k)], now)
+            elif now - c.since > self.cfg.deadline or not any(n != c.original for n in able):
                 self._check_here(c)
             else:
                 self.waiting.append(c)
 
-    def _checker_ok(self, name: str, w, c: Check) -> bool:
-        return (name != c.original and self.verifier.trusted(name) and w.caps.kind == "sim"
-                and w.caps.supports(self.task.name) and not w.declined and not w.stalled)
-
-    def _any_checker(self, c: Check) -> bool:
-        return any(self._checker_ok(n, w, c) for n, w in self.sched.workers.items())
-
-    def _checker(self, c: Check):
-        busy = {k.checker for k in self.checks.values()}
-        for name in sorted(self.sched.workers):
-            w = self.sched.workers[name]
-            if name not in busy and not self.sched.inflight(name) and self._checker_ok(name, w, c):
-                return w
-        return None
+    def _checker_ok(self, name: str, w) -> bool:
+        return (self.verifier.trusted(name) and w.caps.kind == "sim" and w.caps.supports(self.task.name)
+                and not w.declined and not w.stalled and name not in self._no_checks)
 
     def _give_check(self, c: Check, w, now: float) -> None:
         sched = self.sched
@@ -588,6 +590,7 @@ class DistributedLearner:
             return
         del self.checks[r.ticket]
         if kind == "decline":
+            self._no_checks.add(r.worker)
             self._check_here(c, f"{r.worker} declined a check")
             return
         orig = self._original(c)
@@ -716,13 +719,17 @@ class DistributedLearner:
                 got = True
                 if q is self.param_queries:
                     self._handle("params", item, time.monotonic())
+                elif q is self.events:
+                    self._queued_bytes -= item[2]
+                    self._handle(item[0], item[1], time.monotonic())
                 else:
                     self._handle(*item, time.monotonic())
         if not got:
             try:
-                kind, obj = self.events.get(timeout=timeout)
+                kind, obj, size = self.events.get(timeout=timeout)
             except queue.Empty:
                 return
+            self._queued_bytes -= size
             self._handle(kind, obj, time.monotonic())
 
     def _tell(self, b):
@@ -761,8 +768,17 @@ class DistributedLearner:
         """Void the applied updates from ``to`` on: restore the starting state, re-apply the recorded
         updates before ``to`` (the same rows, so the same bits) and run ``to`` again, keeping its rows
         from workers still in good standing."""
+        while True:  # checks of the updates kept (and of the one run again) are settled here first: a lie
+            # they find may move the rollback further back
+            pending = [c for c in [*self.waiting, *self.checks.values()] if c.update <= to]
+            self.waiting, self.checks = [], {}
+            for c in pending:
+                self._check_here(c)
+            if self._rollback_to is not None and self._rollback_to < to:
+                to = self._rollback_to
+                continue
+            break
         self._rollback_to = None
-        self.waiting, self.checks = [], {}
         # a new incarnation: workers skip assignments of updates older than the newest they ran in one,
         # and results still in flight for the voided updates now read as foreign
         self.epoch = secrets.token_hex(8)
@@ -932,12 +948,16 @@ class DistributedLearner:
             self._base_state = _copy(self.opt.state())
             told = None  # the previous update's row: its bookkeeping waits until the next job is out
             while True:
-                if self.opt.done:  # the last update is applied: its bookkeeping, then the checks still out
-                    if told is not None:
-                        self._after_update(writer, told, on_update)
-                        told = None
+                if self.opt.done:  # the last update is applied: the checks still out, then its bookkeeping
+                    # (its checkpoint says the run is complete: not written before the checks are settled —
+                    # a run stopped meanwhile resumes from the update before and settles them again)
+                    final, self._unsent = self._unsent, None
                     if self._settled(on_tick, writer):
+                        self._unsent = final
+                        if told is not None:
+                            self._after_update(writer, told, on_update)
                         break
+                    told = None
                     continue  # a lie found: rolled back, the run goes on
                 t0 = time.monotonic()
                 b = self.opt.ask()
@@ -946,6 +966,7 @@ class DistributedLearner:
                 self.verified = {}
                 self.sched.begin(b.update, b.indices, self._known_rows(b))
                 self._params_served.clear()
+                self._resent.clear()
                 self._broadcast(b)
                 self._prefetch_due = hasattr(self.opt, "prefetch")
                 if self.prefetch_at == "broadcast":
@@ -1001,12 +1022,15 @@ class _Applied:
     fingerprint: str
     rows: list[tuple[int, Row]]
     verified: dict[int, bool]
+    _by_index: dict[int, Row] | None = None
 
     def unconfirmed_from(self, worker: str) -> bool:
         return any(r.worker == worker and not self.verified.get(i, False) for i, r in self.rows)
 
     def row(self, index: int) -> Row | None:
-        return next((r for i, r in self.rows if i == index), None)
+        if self._by_index is None:
+            self._by_index = dict(self.rows)
+        return self._by_index.get(index)
 
 
 class _Bucket:
@@ -1031,7 +1055,7 @@ class _Bucket:
 
     def credit(self, n: float) -> None:
         with self._lock:
-            self.tokens += n
+            self.tokens = min(self.tokens + n, 4.0 * self.burst)  # saved-up credit stays bounded
 
 
 def _copy(state: dict) -> dict:

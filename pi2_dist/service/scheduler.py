@@ -145,6 +145,7 @@ class Scheduler:
                  rollout_time: float = 0.01, robot_time: float = 0.0, max_share: float = 1.0,
                  guard_newcomers: bool = False) -> None:
         self.guard_newcomers = bool(guard_newcomers)
+        self._rotation = 0
         if not 0.0 < max_share <= 1.0:
             raise ValueError(f"max_share must be in (0, 1], got {max_share}")
         self.max_share = float(max_share)
@@ -341,7 +342,12 @@ class Scheduler:
         if self.guard_newcomers:
             proven = [w for w in cands if w.rollouts > 0]
             if proven:
-                fresh_ones = sorted((w for w in cands if w.rollouts == 0), key=lambda w: w.caps.worker)
+                # newcomers that never missed first, in a rotating order: a name early in the alphabet
+                # gives a flood of tokens no precedence over a worker that joined among them
+                fresh_ones = [w for w in cands if w.rollouts == 0]
+                self._rotation = (self._rotation + 1) % max(1, len(fresh_ones))
+                fresh_ones = fresh_ones[self._rotation:] + fresh_ones[:self._rotation]
+                fresh_ones.sort(key=lambda w: w.penalty > 0)  # (a stable sort keeps the rotation)
                 cands = proven + fresh_ones[:len(proven)]
         if not cands:
             return []
@@ -421,9 +427,8 @@ class Scheduler:
             if w.caps.concurrency >= len(t.indices):
                 self.stats.backups += 1
                 out.append(self._issue(w, t.indices, now, backup_of=t.ticket))
-        for t in tickets[:len(idle)]:
-            t.backed = True
-            self._suspects.discard(t.ticket)
+                t.backed = True  # (only a ticket that got a copy stops being a suspect)
+                self._suspects.discard(t.ticket)
         return out
 
     # --- voiding ---------------------------------------------------------------------------------------
