@@ -455,13 +455,18 @@ class DistributedLearner:
             w = self.sched.workers.get(name)
             if w is not None and w.rollouts == 0 and w.penalty > 0 and not self.sched.inflight(name) \
                     and not any(c.checker == name for c in self.checks.values()):
+                key = self._tokens[name]
                 self._member_down(name, "was dropped (never delivered; the member cap is reached)", quiet=True)
+                if len(self._parked) < PARKED_MAX:  # its token is still there: it waits for a seat again
+                    self._parked[name] = (keys.parse_worker_token(key), key)
                 return True
         return False
 
     def _seat_parked(self) -> None:
         """Give free or freeable seats to the tokens waiting longest (every second while any wait)."""
-        while self._parked and (len(self._tokens) < self.cfg.max_workers or self._make_room()):
+        for _ in range(len(self._parked)):  # (a demoted member goes to the back: each waiting token once)
+            if not (self._parked and (len(self._tokens) < self.cfg.max_workers or self._make_room())):
+                break
             name = next(iter(self._parked))
             caps, key = self._parked.pop(name)
             self._member_up(caps, key)

@@ -531,7 +531,12 @@ class Scheduler:
             other = self.tickets[oid]
             self._close(other, "voided")
             if t.backup_of == other.ticket:  # the suspect lost again: as good as a missed deadline
-                self._missed(other.worker, now)
+                loser = self.workers.get(other.worker)
+                if self.guard_newcomers and loser is not None and loser.rollouts == 0 and not loser.stalled:
+                    loser.penalty += 1  # a newcomer that lost a race by a hair is not held back for a
+                    # cool-off (its tickets stay suspects until it delivers one on time)
+                else:
+                    self._missed(other.worker, now)
         for k, i in enumerate(t.indices):
             self.done[i] = Row(r.q[k], float(r.phi[k]), r.status[k], r.reason[k],
                                {m: float(v[k]) for m, v in r.metrics.items()}, float(r.start[k]), float(r.end[k]),
