@@ -9,7 +9,10 @@ Each run is ``pi2 local --task T --workers W ...``; a "chaos" loop picks a rando
 here), SIGKILLs it and, after a short random pause, starts a replacement ``pi2 worker`` on the run's
 local router. When a run ends its curve is compared with the in-process runner's (same seed), and
 ``rollouts.csv`` with the batches the in-process run executed: every ``(update, index)`` exactly once.
-Prints a markdown summary and writes ``summary.json`` in ``--out``.
+The learner verifies as ``pi2 local`` does by default (``--verify`` sets another rate): every worker,
+each replacement included, starts on probation; the checks each run made are read from its closing
+log line (``N rollouts checked (M recomputed here), K mismatches, quarantined …``). Prints a markdown
+summary and writes ``summary.json`` in ``--out``.
 """
 
 from __future__ import annotations
@@ -27,6 +30,8 @@ import time
 from pathlib import Path
 
 PI2 = [sys.executable, "-m", "pi2_dist.cli"]
+CLOSING = re.compile(r"(\d+) rollouts checked \((\d+) recomputed here\), (\d+) mismatches, quarantined (.+?), "
+                     r"(\d+) rollbacks")
 
 
 def children(pid: int) -> list[int]:
@@ -81,7 +86,8 @@ def one_run(args, seed: int, out: Path, rng: random.Random, deadline_at: float) 
     t0 = time.monotonic()
     local = subprocess.Popen([*PI2, "local", "--task", args.task, "--workers", str(args.workers), "--updates",
                               str(args.updates), "--rollouts", str(args.rollouts), "--seed", str(seed), "--out",
-                              str(run_dir), "--no-progress", "--restarts", "0"],  # the chaos loop replaces workers itself
+                              str(run_dir), "--no-progress", "--restarts", "0",  # the chaos loop replaces workers itself
+                              *(["--verify", args.verify] if args.verify is not None else [])],
                              stdout=log, stderr=subprocess.STDOUT,
                              stdin=subprocess.DEVNULL, env={**os.environ, "PYTHONUNBUFFERED": "1"})
     ours: list[subprocess.Popen] = []
@@ -147,6 +153,8 @@ def one_run(args, seed: int, out: Path, rng: random.Random, deadline_at: float) 
     from pi2_dist.learner import checkpoint
 
     _, meta = checkpoint.load(run_dir)
+    closing = CLOSING.findall((out / f"local-s{seed}.log").read_text(errors="replace"))
+    checked, here, mism, quar, rb = closing[-1] if closing else (-1, -1, -1, "?", -1)
     return {
         "seed": seed, "returncode": local.returncode, "wall_s": round(wall, 1), "updates": len(curve) - 1,
         "rollouts": len(rows), "lost": len(expected - set(got_keys)), "doubled": len(got_keys) - len(set(got_keys)),
@@ -154,6 +162,8 @@ def one_run(args, seed: int, out: Path, rng: random.Random, deadline_at: float) 
         "reassigned": int(meta.get("reassigned", 0)), "dropped": meta.get("dropped", {}),
         "identical": bool(np.array_equal(np.array(costs), np.array(want), equal_nan=True) and len(costs) == len(want)),
         "final_cost": costs[-1] if costs else None, "calm_final_cost": want[-1],
+        "closing_line": bool(closing), "checked": int(checked), "on_learner": int(here), "mismatches": int(mism),
+        "quarantined": quar, "rollbacks": int(rb),
     }
 
 
@@ -170,6 +180,7 @@ def main(argv=None) -> int:
     ap.add_argument("--restart-min", type=float, default=0.2)
     ap.add_argument("--restart-max", type=float, default=3.0)
     ap.add_argument("--grace", type=float, default=300.0, help="seconds a run may go past --minutes")
+    ap.add_argument("--verify", default=None, metavar="RATE|all|off", help="pi2 local's --verify (default: its own, 0.05)")
     ap.add_argument("--out", type=Path, required=True)
     args = ap.parse_args(argv)
     args.out.mkdir(parents=True, exist_ok=True)
@@ -186,8 +197,10 @@ def main(argv=None) -> int:
         (args.out / "summary.json").write_text(json.dumps({"args": {k: str(v) for k, v in vars(args).items()},
                                                            "runs": runs}, indent=1))
     tot = {k: sum(r[k] for r in runs) for k in ("updates", "rollouts", "lost", "doubled", "extra", "kills",
-                                                "restarts", "reassigned")}
+                                                "restarts", "reassigned", "checked", "on_learner", "mismatches",
+                                                "rollbacks")}
     ok = all(r["returncode"] == 0 and r["identical"] and r["lost"] == r["doubled"] == r["extra"] == 0 for r in runs)
+    quarantined = [f"{r['seed']}: {r['quarantined']}" for r in runs if r["quarantined"] not in ("none", "?")]
     print(f"\n## Soak: {len(runs)} `pi2 local` runs of {args.task} (W={args.workers}, U={args.updates}, "
           f"K={args.rollouts}) in {(time.monotonic() - t0) / 60:.1f} min, a worker SIGKILLed every "
           f"{args.kill_min:g}-{args.kill_max:g} s and restarted {args.restart_min:g}-{args.restart_max:g} s later\n")
@@ -197,6 +210,9 @@ def main(argv=None) -> int:
     print(f"| {len(runs)} | {tot['updates']} | {tot['rollouts']} | {tot['kills']} | {tot['restarts']} | "
           f"{tot['reassigned']} | {tot['lost']} | {tot['doubled']} | "
           f"{sum(r['identical'] for r in runs)}/{len(runs)} |")
+    print(f"\nverification ({args.verify or 'default'}): {tot['checked']} rollouts checked, {tot['on_learner']} of them "
+          f"recomputed on the learner, {tot['mismatches']} mismatches, {tot['rollbacks']} rollbacks; quarantined: "
+          f"{', '.join(quarantined) or 'none'}; closing line in {sum(r['closing_line'] for r in runs)}/{len(runs)} logs")
     print(f"\nper run: wall {min(r['wall_s'] for r in runs)}-{max(r['wall_s'] for r in runs)} s; final cost == calm "
           f"final cost in {sum(r['final_cost'] == r['calm_final_cost'] for r in runs)}/{len(runs)} runs; "
           f"{'PASS' if ok else 'FAIL'}")

@@ -86,11 +86,12 @@ def test_ray_column_skips_with_a_clear_message(monkeypatch):
 
 
 def test_bench_smoke_over_real_processes(tmp_path):
-    """A tiny `pi2 bench` end to end: raw, pi2 local, Pool, latency, wire, capacity, scaling, work."""
+    """A tiny `pi2 bench` end to end: raw, pi2 local, Pool, latency, wire, capacity, scaling, work (verify:
+    its own smoke below)."""
     out = tmp_path / "bench.json"
     cmd = [sys.executable, "-m", "pi2_dist.cli", "bench", "--task", "viapoint-kin-2", "--workers", "2",
            "--updates", "2", "--warmup", "1", "--rounds", "2", "--tiny-updates", "3", "--fake-workers", "3", "--fake-per-worker", "1",
-           "--fake-processes", "1", "--fake-updates", "2", "--scaling", "1", "--skip", "ray", "--json", str(out)]
+           "--fake-processes", "1", "--fake-updates", "2", "--scaling", "1", "--skip", "ray,verify", "--json", str(out)]
     p = subprocess.run(cmd, capture_output=True, text=True, timeout=240)
     assert p.returncode == 0, p.stderr[-3000:]
     rep = json.loads(out.read_text())
@@ -103,7 +104,8 @@ def test_bench_smoke_over_real_processes(tmp_path):
     w = rep["wire"]
     assert w["measured"]["result_B"] > 0 and w["eps_B"] > w["result_B_per_rollout_codec"]
     cap = rep["capacity"][0]
-    assert cap["joined"] == 3 and cap["absorb_per_s_cpu"] > 0 and not cap["dropped"]
+    # the only drops allowed: losing copies of a ticket the scheduler gave to more than one newcomer
+    assert cap["joined"] == 3 and cap["absorb_per_s_cpu"] > 0 and set(cap["dropped"]) <= {"stale", "late"}, cap
     assert rep["scaling"][0]["workers"] == 1
     assert rep["work"]["50x10_K10_N250"]["tell_ms"] > 0
     assert any(t["target"].startswith("pi2 local / raw") for t in rep["targets"])
@@ -116,3 +118,24 @@ def test_bench_bad_flags_give_one_line():
     p = subprocess.run([sys.executable, "-m", "pi2_dist.cli", "bench", "--task", "viapoint-kin-2", "--only", "bogus"],
                        capture_output=True, text=True, timeout=60)
     assert p.returncode == 2 and "unknown section" in p.stderr
+
+
+def test_bench_verify_section_smoke(tmp_path):
+    """`pi2 bench --only verify` on a tiny run: verification off, default and all, each with numbers, the
+    probation phase apart, the same curve in every mode (no timing asserted)."""
+    out = tmp_path / "verify.json"
+    cmd = [sys.executable, "-m", "pi2_dist.cli", "bench", "--task", "viapoint-kin-2", "--workers", "2", "--only",
+           "verify", "--warmup", "1", "--rounds", "1", "--verify-updates", "3", "--verify-lead", "0", "--json", str(out)]
+    p = subprocess.run(cmd, capture_output=True, text=True, timeout=180)
+    assert p.returncode == 0, p.stderr[-3000:]
+    v = json.loads(out.read_text())["verify"]
+    for mode in ("off", "default", "all"):
+        assert v[mode]["rollouts_per_s"] > 0 and v[mode]["updates_measured"] >= 3, (mode, v[mode])
+    assert v["off"]["rollouts_checked"] == 0
+    assert v["all"]["rollouts_checked"] > 0 and v["all"]["updates_with_a_check"] > 0
+    assert v["default"]["vs_off_by_round"] and v["all"]["vs_off_median"] > 0
+    pr = v["probation_phase"]
+    assert pr["updates_median"] >= 1 and pr["default_ms_median"] > 0 and pr["off_ms_median"] > 0
+    assert pr["rounds"][0]["default_checked"] > 0  # every rollout of a new worker is checked
+    assert all(v["curves_equal"].values()) and not v["quarantined"], v
+    assert "Verification (pi2 local" in p.stdout

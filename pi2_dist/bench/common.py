@@ -20,7 +20,7 @@ class BenchConfig:
     workers: int = 2
     updates: int = 30
     warmup: int = 3
-    rounds: int = 3  # raw, local, pool, ray (and the tiny task) are run this many times, interleaved
+    rounds: int = 3  # raw, local, pool, ray, verify (and the tiny task) are run this many times, interleaved
     rollouts: int = 10
     reuse: int = 5
     seed: int = 0
@@ -34,7 +34,9 @@ class BenchConfig:
     fake_per_worker: tuple[int, ...] = (1, 10)  # rollouts per result message (extra points at W=100)
     fake_rollout_s: float = 0.005  # fixed duration of a fake rollout
     fake_updates: int = 8
-    sections: tuple[str, ...] = ("raw", "local", "pool", "ray", "latency", "wire", "capacity", "work")
+    verify_updates: int = 300  # measured updates per run of the verification section (after probation)
+    verify_lead: int = 0  # updates more per run before the window may start (room for a late worker to join in)
+    sections: tuple[str, ...] = ("raw", "local", "pool", "ray", "latency", "wire", "capacity", "work", "verify")
 
     @property
     def raw_threads(self) -> int:

@@ -1,5 +1,6 @@
 """``pi2 local`` measured through its Python API (:func:`pi2_dist.service.local.run_local`): a router,
-W worker processes and the learner over Zenoh on loopback, learner bookkeeping, files and update included."""
+W worker processes and the learner over Zenoh on loopback, learner bookkeeping, files and update included.
+Verification runs at ``pi2 local``'s defaults (as a user runs it); :mod:`.verify` measures its cost."""
 
 from __future__ import annotations
 
@@ -61,7 +62,8 @@ def run_local(cfg: BenchConfig, *, task_name: str | None = None, workers: int | 
         learner, timed = holder["learner"], holder["timed"]
         busy = worker_busy(lcfg.out / "rollouts.csv")
         segments = tl.segments(lcfg.out / "rollouts.csv", max(cfg.warmup, 1))
-    m = Measurement("local", note=f"pi2 local, {W} workers x 1 thread; whole run incl. start-up {wall:.2f} s")
+    m = Measurement("local", note=f"pi2 local, {W} workers x 1 thread, verify={lcfg.verify:g} probation={lcfg.probation}; "
+                                  f"whole run incl. start-up {wall:.2f} s")
     for k in range(1, len(timed.ends)):
         record(m, k, max(cfg.warmup, 1), timed.rows[k], timed.ends[k] - timed.ends[k - 1], timed.times[k])
     # latency: the learner's ask → tell, without the files written after it

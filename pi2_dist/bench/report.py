@@ -17,7 +17,7 @@ from .common import BenchConfig, merge
 
 log = logging.getLogger("pi2.bench")
 
-SECTIONS = ("raw", "local", "pool", "ray", "latency", "wire", "capacity", "scaling", "work")
+SECTIONS = ("raw", "local", "pool", "ray", "latency", "wire", "capacity", "scaling", "work", "verify")
 
 
 def machine() -> dict:
@@ -59,6 +59,7 @@ def run_bench(cfg: BenchConfig, *, say: Callable[[str], None] = print, scaling: 
     from .capacity import run_capacity
     from .local import run_local
     from .raw import run_raw, run_sim_only
+    from .verify import Section as VerifySection
     from .work import learner_work
 
     sec = set(cfg.sections)
@@ -87,6 +88,7 @@ def run_bench(cfg: BenchConfig, *, say: Callable[[str], None] = print, scaling: 
     wire_counts: dict = {}
     pool_runner = ray_runner = None
     lat_rounds: dict[str, list] = {}
+    ver = VerifySection(cfg, say) if "verify" in sec else None
     try:
         if "pool" in sec:
             pool_runner = baselines.PoolRunner(cfg.workers)
@@ -105,6 +107,8 @@ def run_bench(cfg: BenchConfig, *, say: Callable[[str], None] = print, scaling: 
                 m, wc = run_local(cfg, monitor="wire" in sec and r == 0)
                 wire_counts = wc or wire_counts
                 keep(m, r)
+            if ver is not None:
+                ver.round(r)
             if pool_runner is not None:
                 keep(pool_runner.run(cfg), r)
             if ray_runner is not None:
@@ -140,6 +144,8 @@ def run_bench(cfg: BenchConfig, *, say: Callable[[str], None] = print, scaling: 
             lat[mode]["rounds_update_ms"] = [m.summary()["update_ms_median"] for m in ms]
         rep["latency"] = lat
     rep["throughput"] = thr
+    if ver is not None:
+        rep["verify"] = ver.report()
     if "wire" in sec:
         w = {"measured": wire.per_rollout(wire_counts) if wire_counts else {},
              "result_B_per_rollout_codec": round(wire.result_bytes(task, metrics=1), 1), **wire.eps_design(task)}
@@ -201,7 +207,7 @@ def _get(d: dict, *path, default=float("nan")):
 
 
 def targets(rep: dict) -> list[dict]:
-    """The issue's targets, with the measured value and whether it is met."""
+    """The targets, with the measured value and whether it is met."""
     thr = rep.get("throughput", {})
     lim = thr.get("limit_rollouts_per_s", _get(thr, "raw", "rollouts_per_s"))
     local = _get(thr, "local", "rollouts_per_s")
@@ -228,6 +234,13 @@ def targets(rep: dict) -> list[dict]:
         add("learner work, 50x10 K=10 N=250 (ms)", big, "<= 20", big <= 20)
     frac = _get(thr, "local", "tell_fraction")
     add("learner work / update wall (this task)", frac, "<= 0.05", frac <= 0.05)
+    v = rep.get("verify", {})
+    if v:
+        c = _get(v, "default", "cost_median")
+        add("verification cost at the default rate, past probation (1 - rollouts/s vs off, median of rounds)", c,
+            "<= 0.10", c <= 0.10)
+        w = _get(v, "default", "cost_within_run_pooled")
+        add("the same, against the run's own unchecked updates (pooled)", w, "<= 0.10", w <= 0.10)
     wr = rep.get("wire", {})
     if wr:
         add("result bytes per rollout depend on D·B", "no (q is (n,N))", "independent", True)
@@ -239,8 +252,10 @@ def table(rep: dict) -> str:
     thr = rep.get("throughput", {})
     lines = [f"**{rep['task']['name']}** — {rep['task']['describe']}; W={rep['config']['workers']}, "
              f"K={rep['config']['rollouts']}, reuse={rep['config']['reuse']} "
-             f"({rep['task']['rollouts_per_update']} rollouts simulated per update)", "",
-             "| mode | rollouts/s | vs raw (median of rounds) | update ms (median) | learner tell ms |", "|---|---:|---:|---:|---:|"]
+             f"({rep['task']['rollouts_per_update']} rollouts simulated per update)", ""]
+    if thr:
+        lines += ["| mode | rollouts/s | vs raw (median of rounds) | update ms (median) | learner tell ms |",
+                  "|---|---:|---:|---:|---:|"]
     lim = thr.get("limit_rollouts_per_s", _get(thr, "raw", "rollouts_per_s"))
     for k in ("sim_only", "raw", "local", "pool", "ray"):
         if k in thr:
@@ -248,6 +263,9 @@ def table(rep: dict) -> str:
             ratio = s.get("vs_raw_median", s["rollouts_per_s"] / lim)
             lines.append(f"| {k} | {s['rollouts_per_s']:.1f} | {ratio:.1%} | "
                          f"{s['update_ms_median']:.3f} | {s['tell_ms_median']:.3f} |")
+    ver = rep.get("verify")
+    if ver:
+        lines += ([""] if thr else []) + [verify_table(rep)]
     lat = rep.get("latency")
     if lat:
         lines += ["", f"Update latency, tiny task {rep['config']['tiny_task']} (K={rep['config']['tiny_rollouts']}):", "",
@@ -257,7 +275,54 @@ def table(rep: dict) -> str:
     if rep.get("targets"):
         lines += ["", "| target | measured | goal | met |", "|---|---:|---:|:-:|"]
         for t in rep["targets"]:
-            lines.append(f"| {t['target']} | {t['value']} | {t['goal']} | {'yes' if t['met'] else 'no'} |")
+            lines.append(f"| {t['target']} | {t['value']} | {t['goal']} | {'yes' if t['met'] else ('no' if t['met'] is False else '—')} |")
+    return "\n".join(lines)
+
+
+def _median_of(rows: list[dict], key: str):
+    vals = [r[key] for r in rows if r.get(key) is not None]
+    return statistics.median(vals) if vals else "?"
+
+
+def verify_table(rep: dict) -> str:
+    """Rollouts/s of ``pi2 local`` with verification off, at the default rate and with every rollout
+    checked (steady state, past probation), and the probation phase."""
+    v = rep["verify"]
+    off = v["off"]["rollouts_per_s"]
+    out_ = v.get("rounds_left_out") or []
+    lines = [f"Verification (pi2 local, {v['updates_per_run']} updates per run, measured past probation"
+             + (f"; {len(out_)} of {len(v['off']['rounds_rollouts_per_s'])} rounds left out, a worker idle in "
+                f"some run: rounds {[r + 1 for r in out_]}" if out_ else "") + "):", "",
+             "| verification | rollouts/s | vs off (median of rounds) | update ms (median) | rollouts checked "
+             "(on the learner) | updates in which a check settled |", "|---|---:|---:|---:|---:|---:|"]
+    for name, label in (("off", "off (`--verify off --probation 0`)"),
+                        ("default", f"default (`--verify {v['rate']:g}`, probation {v['probation']})"),
+                        ("all", f"all (`--verify all`, probation {v['probation']})")):
+        s = v[name]
+        ratio = s.get("vs_off_median", s["rollouts_per_s"] / off if off else float("nan"))
+        share = s["updates_with_a_check"] / max(s["updates_measured"], 1)
+        lines.append(f"| {label} | {s['rollouts_per_s']:.1f} | {ratio:.1%} | {s['update_ms_median']:.3f} | "
+                     f"{s['rollouts_checked']} ({s['rollouts_recomputed_on_learner']}) | "
+                     f"{s['updates_with_a_check']} of {s['updates_measured']} ({share:.0%}) |")
+    p = v["probation_phase"]
+    lines += ["", f"Probation phase (the first {p['updates_median']:g} updates, up to the one at which every worker "
+                  f"was trusted; median of the {p.get('rounds_counted', '?')} rounds with every worker at work in "
+                  f"them; learner's ask → tell summed): {p['default_ms_median']:.1f} ms at the default rate, {p['all_ms_median']:.1f} ms "
+                  f"with all checked, {p['off_ms_median']:.1f} ms without checks (default minus off by round: "
+                  f"{min(p['extra_ms_by_round']):+.0f} to {max(p['extra_ms_by_round']):+.0f} ms); at the default rate "
+                  f"{_median_of(p['rounds'], 'default_checked')} rollouts checked in it, "
+                  f"{_median_of(p['rounds'], 'default_on_learner')} of them recomputed on the learner."]
+    d = v["default"]
+    if d.get("update_ms_median_with_check") is not None and d.get("update_ms_median_without_check") is not None:
+        lines += ["", f"At the default rate a check settled in {d['share_of_updates_with_a_check']:.0%} of the updates: "
+                      f"{d['update_ms_median_with_check']:.3f} ms (median; mean {d['update_ms_mean_with_check']:.3f}) "
+                      f"against {d['update_ms_median_without_check']:.3f} ms (mean "
+                      f"{d['update_ms_mean_without_check']:.3f}) for those without; the run's time against its own "
+                      f"unchecked updates (same load, interleaved at random): cost "
+                      f"{d.get('cost_within_run_pooled', float('nan')):.1%} pooled, by round "
+                      f"{d.get('cost_within_run_by_round')}; per-round ratios to off: "
+                      f"{d['vs_off_by_round']} (all: {v['all']['vs_off_by_round']}). Curves equal across "
+                      f"the settings: {all(v['curves_equal'].values())}."]
     return "\n".join(lines)
 
 

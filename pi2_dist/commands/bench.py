@@ -1,4 +1,5 @@
-"""``pi2 bench``: raw limit, ``pi2 local``, Pool and Ray side by side; latency, bytes, learner capacity.
+"""``pi2 bench``: raw limit, ``pi2 local``, Pool and Ray side by side; latency, bytes, learner capacity,
+the cost of verification.
 
 ``pi2 bench-plot A.json B.json --out docs/img/scaling.png`` draws the scaling figure of saved reports.
 """
@@ -35,7 +36,7 @@ def bench_cmd(
     reuse: int = typer.Option(5, "--reuse", help="rollouts reused from the previous update"),
     seed: int = typer.Option(0, "--seed"),
     only: str = typer.Option("", "--only", help="comma list of sections: raw,local,pool,ray,latency,wire,"
-                                                 "capacity,scaling,work (default: all)"),
+                                                 "capacity,scaling,work,verify (default: all)"),
     skip: str = typer.Option("", "--skip", help="comma list of sections to leave out"),
     tiny_task: str = typer.Option("viapoint-kin-2", "--tiny-task", help="task of the update-latency measurement"),
     tiny_rollouts: int = typer.Option(4, "--tiny-rollouts", help="K of the update-latency measurement"),
@@ -48,9 +49,15 @@ def bench_cmd(
     fake_rollout_ms: float = typer.Option(5.0, "--fake-rollout-ms", help="duration of a fake rollout"),
     fake_updates: int = typer.Option(8, "--fake-updates", help="measured updates per capacity point"),
     scaling: str = typer.Option("1,2,3,4", "--scaling", help="worker counts of the pi2 local scaling curve"),
+    verify_updates: int = typer.Option(300, "--verify-updates",
+                                       help="measured updates per run of the verify section (after probation)"),
+    verify_lead: int = typer.Option(0, "--verify-lead",
+                                    help="updates more per run of the verify section, before its window may start "
+                                         "(room for a worker that joins in late)"),
     plot: Optional[Path] = typer.Option(None, "--plot", help="write the scaling figure of this run (PNG)"),
 ) -> None:
-    """Measure rollouts/s and update latency: raw limit, pi2 local, multiprocessing.Pool and Ray."""
+    """Measure rollouts/s and update latency: raw limit, pi2 local, multiprocessing.Pool and Ray; the cost of
+    verification (pi2 local with checks off, at the default rate, all checked)."""
     from pi2_dist.bench.common import BenchConfig
     from pi2_dist.bench.report import SECTIONS, run_bench, table
 
@@ -62,6 +69,8 @@ def bench_cmd(
         fail("--updates, --warmup and --rounds must be >= 1")
     if rollouts < 1 or not 0 <= reuse < rollouts:
         fail(f"need --rollouts >= 1 and 0 <= --reuse < --rollouts, got K={rollouts}, reuse={reuse}")
+    if verify_updates < 1 or verify_lead < 0:
+        fail(f"need --verify-updates >= 1 and --verify-lead >= 0, got {verify_updates} and {verify_lead}")
     if tiny_rollouts < 1 or tiny_updates < 2 or fake_processes < 1 or fake_sessions < 1 or fake_updates < 1 or fake_rollout_ms < 0:
         fail("--tiny-rollouts, --fake-processes, --fake-updates must be >= 1, --tiny-updates >= 2, "
              "--fake-rollout-ms >= 0")
@@ -76,7 +85,8 @@ def bench_cmd(
                       seed=seed, tiny_task=tiny_task, tiny_rollouts=tiny_rollouts, tiny_updates=tiny_updates,
                       fake_workers=_ints(fake_workers, "--fake-workers"), fake_processes=fake_processes,
                       fake_sessions=fake_sessions, fake_per_worker=_ints(fake_per_worker, "--fake-per-worker"),
-                      fake_rollout_s=fake_rollout_ms / 1e3, fake_updates=fake_updates, sections=tuple(sections))
+                      fake_rollout_s=fake_rollout_ms / 1e3, fake_updates=fake_updates,
+                      verify_updates=verify_updates, verify_lead=verify_lead, sections=tuple(sections))
     rep = run_bench(cfg, scaling=_ints(scaling, "--scaling"))
     print()
     print(table(rep))
