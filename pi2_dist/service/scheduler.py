@@ -79,6 +79,9 @@ class Stats:
     dropped: dict[str, int] = field(default_factory=dict)
 
 
+NEWCOMER_WAIT = 0.2  # (guard_newcomers) share of its deadline a newcomer's ticket runs before a backup
+
+
 class _Penalty:
     """``penalty`` of a :class:`_Tracked` worker: every write (the scheduler's or a caller's) is reported to
     the scheduler that holds the worker, so it knows the suspects' tickets without scanning the fleet."""
@@ -396,6 +399,12 @@ class Scheduler:
         if not self._suspects:
             return []
         suspects = [self.tickets[i] for i in self._suspects]
+        if self.guard_newcomers:  # a newcomer's ticket is backed up only after a fifth of its deadline: an
+            # honest one delivers long before (no copy wasted), one that never delivers costs a fifth
+            suspects = [t for t in suspects if self._worker_penalty(t.worker) > 0
+                        or now - t.issued >= NEWCOMER_WAIT * (t.deadline - t.issued)]
+            if not suspects:
+                return []
         idle = sorted((w for w in self.workers.values()
                        if self._eligible(w) and w.caps.concurrency > 0 and w.caps.worker not in self._inflight
                        and not w.stalled and w.penalty == 0), key=lambda w: w.caps.worker)
@@ -415,6 +424,10 @@ class Scheduler:
             self.stats.backups += 1
             out.append(self._issue(w, t.indices, now, backup_of=t.ticket))
         return out
+
+    def _worker_penalty(self, name: str) -> int:
+        w = self.workers.get(name)
+        return 0 if w is None else w.penalty
 
     def _probe(self, suspects: list[Ticket], idle: list[WorkerState], now: float) -> list[Ticket]:
         """No worker has delivered yet (``guard_newcomers``): every idle one gets a copy of a suspect ticket,
