@@ -33,7 +33,9 @@ def test_hostile_peer_does_not_bend_theta_and_costs_bounded_time(tmp_path):
         assert d.get(reason, 0) >= 1, (reason, d)
     for w in ("w0", "w1"):
         assert "dropped job message" in o.logs[w] and "dropped assign message" in o.logs[w], o.logs[w][-2000:]
-    assert "sink-0 missed its deadline" in o.logs["learner"]
+    # the fake worker was given work and never delivered it: its ticket ran out, or (a newcomer's ticket is
+    # backed up once a fifth of its deadline has passed) an honest worker's copy of it won
+    assert "sink-0 missed its deadline" in o.logs["learner"] or "(a suspect worker's) given to" in o.logs["learner"]
     extra = o.wall - calm.wall
     print(f"\nhostile peer: {o.wall:.1f} s vs {calm.wall:.1f} s undisturbed (+{extra:.1f} s); dropped {d}")
     # bounded: the never-delivering fake worker costs about one deadline (1 s) plus the cool-off

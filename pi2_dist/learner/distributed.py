@@ -161,6 +161,7 @@ class DistributedLearner:
         self._pick = random.Random(secrets.randbits(64))  # which idle worker checks (not predictable)
         self._queued_bytes = 0  # payload bytes of the results waiting in ``events``
         self._joins = 0
+        self._backups_logged = 0  # backup lines logged in the open update
         self._last_seat = 0.0
         self.session: zenoh.Session | None = None
         self._job_bytes: bytes | None = None
@@ -319,7 +320,9 @@ class DistributedLearner:
     def _send_assignments(self, tickets, now: float) -> None:
         for t in tickets:
             if t.backup_of is not None:
-                log.info("backup of ticket %d (a suspect worker's) given to %s", t.backup_of, t.worker)
+                self._backups_logged += 1
+                if self._backups_logged <= 5:  # a few per update (a flood of tokens makes many copies)
+                    log.info("backup of ticket %d (a suspect worker's) given to %s", t.backup_of, t.worker)
             self._credit(t.worker)
             a = codec.Assign(self.run_id, self.epoch, self.sched.update, t.worker, t.ticket, t.indices,
                              _seconds_left(t, now), self._job_digest)
@@ -972,6 +975,7 @@ class DistributedLearner:
                 self.sched.begin(b.update, b.indices, self._known_rows(b))
                 self._params_served.clear()
                 self._resent.clear()
+                self._backups_logged = 0
                 self._broadcast(b)
                 self._prefetch_due = hasattr(self.opt, "prefetch")
                 if self.prefetch_at == "broadcast":
