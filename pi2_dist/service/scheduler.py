@@ -16,6 +16,11 @@ Rules (the determinism of the run never depends on them: a rollout's result is a
   pending, an idle trusted worker gets a backup copy of a suspect's ticket, and the first result
   wins (a never-delivering peer costs at most the backup's compute time, not a deadline). (A worker frozen for longer than the Zenoh lease loses its
   token and comes back as a new member when it resumes.)
+- With ``guard_newcomers`` (the learner's setting), a worker that has not delivered yet is a
+  *newcomer*: workers that have delivered go first, at most as many newcomers as them get tickets at
+  once, and a newcomer's ticket is a suspect once a fifth of its deadline has passed; before anyone
+  has delivered, every idle worker gets a copy of a held ticket. A flood of tokens that never deliver
+  then costs backups rather than deadlines.
 """
 
 from __future__ import annotations
