@@ -1,4 +1,4 @@
-"""A worker batch's fixed costs: the DMP fast path and the worker batch, fast vs reference (issue 9).
+"""A worker batch's fixed costs: the DMP fast path and the worker batch, fast vs reference.
 
     nice -n 10 .venv/bin/python scripts/bench_worker_batch.py            # markdown tables on stdout
 

@@ -1,4 +1,4 @@
-"""In-process learning of the via-point arms over several seeds (docs/results.md, issue 2).
+"""In-process learning of the via-point arms over several seeds (docs/results.md §1).
 
     .venv/bin/python scripts/viapoint_inprocess.py viapoint-kin-2 viapoint-kin-10 viapoint-kin-50 --seeds 5
 """

@@ -7,7 +7,7 @@ relative amount). The servo of joint j applies ``K_p (q_des − q) + K_d (q̇_de
 ``K_p = 10^clip(y, 1, 3)`` (10…1000 Nm/rad) and ``K_d = ξ √K_p`` (``ξ`` = :data:`XI`); open loop
 through affine-gain actuators. The gain DOFs use a stiffer transformation system
 (:class:`GainScheduleDMP`, ``α_z = 100``) so that a gain schedule can rise and fall within ~0.1 s;
-the trajectory DOFs and the canonical system (the basis PI² uses) are the pinned ones of SPEC §2.
+the trajectory DOFs and the canonical system (the basis PI² uses) are the pinned ones of pi2_dist/core/dmp.py.
 
 Movement: 1.0 s from ``Q_START`` to ``Q_GOAL`` (a yaw sweep); the tip must pass the via-point
 ``FK(Q_VIA)`` at ``t = 0.5 s``. Initial policy (hand-made): the trajectory DOFs are the
@@ -70,7 +70,7 @@ CONTROL_WEIGHT = 1e-7
 
 
 class GainScheduleDMP(DMP):
-    """The task's 6-DOF DMP: the pinned DMP (SPEC §2) for the trajectory DOFs; the gain DOFs use a
+    """The task's 6-DOF DMP: the pinned DMP for the trajectory DOFs; the gain DOFs use a
     stiffer transformation system (``α_z`` = :data:`GAIN_ALPHA_Z`, ``β_z = α_z/4``) so a gain
     schedule can rise and fall within ~0.1 s instead of ~0.4 s. Their forcing is scaled by
     ``α_z β_z / (α_z⁰ β_z⁰)`` so a unit of θ moves the output by the same amount at steady state

@@ -5,7 +5,7 @@ pitch and an elbow pitch (both about y), two 0.21 m links. Masses: upper link 0.
 0.25 kg, the stylus at the tip 0.05 kg; gravity on. Joint damping (viscous friction) 0.01 by default, armature 0.005.
 
 A PD law with a *time-varying* gain stays open loop (known before the rollout, so it runs in
-``mujoco.rollout``) with three actuators per joint (SPEC §4)::
+``mujoco.rollout``) with three actuators per joint::
 
     <j>_ff : force = ctrl                       ctrl = K_p q_des + K_d q̇_des
     <j>_kp : force = −q · ctrl   (affine gain)  ctrl = K_p

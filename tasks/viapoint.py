@@ -12,7 +12,7 @@ signals)::
 
 The paper weights the acceleration term 0.1 and θᵀθ 0.5 inside the DOF-weighted sum. Both are
 per step with ``dt`` absorbed; with our DMP scaling (θ of order 10²–10³), θᵀθ at 0.5 outweighs the
-via-point and the arm stalls short of it (SPEC §3). The weights used here are pinned below and
+via-point and the arm stalls short of it. The weights used here are pinned below and
 reported in ``docs/results.md``.
 """
 

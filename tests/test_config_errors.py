@@ -1,4 +1,4 @@
-"""Invalid configuration (issue 8): unknown task, negative K, unreadable files, bad endpoints, bad TOML
+"""Invalid configuration: unknown task, negative K, unreadable files, bad endpoints, bad TOML
 values, bad run directories — for `pi2 router`, `pi2 worker`, `pi2 learner` and `pi2 local`: exactly
 one `pi2: error:` line, a non-zero exit, and nothing started or written before it (no run directory,
 no router, no session). Most cases run in-process (CliRunner); a few run as real processes.

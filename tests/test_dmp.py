@@ -38,7 +38,7 @@ def test_basis_properties():
     np.testing.assert_allclose(dmp.g.sum(axis=1), x, rtol=1e-12)  # normalized kernels times x
     assert np.all(np.diff(dmp.most_active) >= 0)  # kernels take turns in order
     assert set(dmp.most_active) == set(range(dmp.n_basis))
-    # the forcing still matters at 300 ms (the SPEC §2 pitfall)
+    # the forcing still matters at 300 ms (with τ = T it would be gone)
     assert x[29] > 0.05
 
 

@@ -1,4 +1,4 @@
-"""Faults survived, measured (issue 8): real `pi2` processes, real Zenoh on loopback, every run audited
+"""Faults survived, measured: real `pi2` processes, real Zenoh on loopback, every run audited
 against the calm in-process run — curve bit-identical, no update lost, every ``(update, index)`` of
 rollouts.csv exactly once (:func:`support.fleet.audit`). Scenarios live in :mod:`support.scenarios`
 (shared with ``scripts/faults_table.py``). Already covered in test_service.py and not repeated here:

@@ -1,4 +1,4 @@
-"""Property-based fuzzing of the wire boundary (issue 8), offline and live.
+"""Property-based fuzzing of the wire boundary, offline and live.
 
 Offline (the codec): structured mutations of every message type — fields of the wrong type, missing
 fields, wrong shapes and dtypes, NaN/inf, oversized arrays, wrong versions and types — decode to a

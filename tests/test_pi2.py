@@ -1,4 +1,4 @@
-"""The vectorized PI² update against the loop transcription of Table I, and SPEC §1's properties."""
+"""The vectorized PI² update against the loop transcription of Table I, and the properties the paper states for it."""
 
 import numpy as np
 import pytest

@@ -1,4 +1,4 @@
-"""The robot tasks of issue 5 (quadruped-gap, phantom-gains) and ``pi2 render``.
+"""The robot tasks (quadruped-gap, phantom-gains) and ``pi2 render``.
 
 Fast: a handful of rollouts per task (the shared conformance test covers the rest of the task
 contract), real MuJoCo, the render command in a real subprocess.

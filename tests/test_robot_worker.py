@@ -1,4 +1,4 @@
-"""Robot workers (issue 6): real `pi2` processes, real Zenoh on 127.0.0.1 free ports, the `--robot sim`
+"""Robot workers: real `pi2` processes, real Zenoh on 127.0.0.1 free ports, the `--robot sim`
 driver (the MuJoCo via-point arm stepped in wall-clock time: a 0.5 s movement takes 0.5 s), user drivers
 loaded by `--robot MODULE:CLASS` from a fixture module, and a worker written from docs/protocol.md that
 does not import pi2_dist. Runs are short (few updates, small K)."""
@@ -260,7 +260,7 @@ def test_an_operator_confirms_on_a_key_and_a_skipped_rollout_is_not_executed(fle
 FOREIGN_ROBOT = r'''
 """A robot-style worker written from docs/protocol.md alone (raw zenoh + msgpack + numpy): it advertises
 kind=robot, concurrency=1, noise=params, asks the learner for the explicit θ+ε of its rollouts, integrates the
-DMP itself (conventions of docs/protocol.md / SPEC §2) and computes the via-point cost of viapoint-kin-2.
+DMP itself (conventions of docs/protocol.md and pi2_dist/core/dmp.py) and computes the via-point cost of viapoint-kin-2.
 Importing pi2_dist (or tasks) is made impossible."""
 import importlib.abc, sys
 class NoPi2(importlib.abc.MetaPathFinder):

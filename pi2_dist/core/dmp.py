@@ -1,15 +1,15 @@
 """Multi-DOF Dynamic Movement Primitives (Ijspeert/Schaal), the policy class PI² improves.
 
-Conventions, pinned (SPEC §2), per DOF with time constant ``τ``::
+Conventions, pinned, per DOF with time constant ``τ``::
 
     τ ż = α_z (β_z (goal − y) − z) + f        τ ẏ = z        τ ẋ = −α_x x,  x(0) = 1
     f_t = g_tᵀ θ,   g_t = ψ(x_t) x_t / Σ_m ψ_m(x_t),   ψ_m(x) = exp(−½ D_m (x − c_m)²)
 
 - ``τ = 2 T`` for a movement of duration ``T``: the authors' MATLAB code runs its DMPs with the
   rate ``0.5/T``. The phase then ends at ``x(T) = e^{−α_x/2} ≈ 0.016`` and the forcing is still
-  ~8 % of its start at 300 ms of a 0.5 s movement (with ``τ = T`` it would be 0.7 %, the pitfall of
-  SPEC §2). The position is within ~1.4 % of the goal at ``T`` and converges after it.
-- ``f`` is *not* multiplied by ``(goal − y0)`` (that slows the high-DOF arms, SPEC §2).
+  ~8 % of its start at 300 ms of a 0.5 s movement (with ``τ = T`` it would be 0.7 %: the forcing
+  would be gone before the via-point). The position is within ~1.4 % of the goal at ``T`` and converges after it.
+- ``f`` is *not* multiplied by ``(goal − y0)`` (that slows the high-DOF arms).
 - ``α_z = 25``, ``β_z = α_z/4``, ``α_x = α_z/3``; ``B`` kernels with centers evenly spaced in time
   over ``[0, T]`` (``c_m = exp(−α_x t_m/τ)``) and widths ``D_m = (0.55 Δc_m)⁻²``.
 - Semi-implicit Euler at ``dt``: step ``t`` uses the phase and state at time ``t·dt``, and the

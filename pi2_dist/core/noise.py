@@ -4,7 +4,7 @@ Learner and workers both call :func:`rollout_noise`; only seeds travel on the wi
 The stream is ``numpy.random.SeedSequence([run_seed, update, index])`` → ``PCG64`` → standard
 normals, so any process with numpy ≥ 1.17 regenerates it bit for bit. The global RNG is never used.
 
-Noise modes (SPEC §1):
+Noise modes:
 
 - ``step``: a fresh draw for every time step (Table I as written);
 - ``rollout``: one draw per rollout, held for all steps (PI^BB style);

@@ -1,4 +1,4 @@
-"""Learning rates of the policy-gradient baselines, chosen by the sweep in notes/compare.md
+"""Learning rates of the policy-gradient baselines, chosen by the sweep of docs/results.md §4
 (``pi2 sweep``; seeds 100–102, disjoint from the 10 table seeds 0–9). Each method gets its best
 setting on each arm (never tuned down). The MuJoCo arms ``viapoint-d`` have smaller sweeps of their
 own (viapoint-2: 3 seeds, both rules; viapoint-10: 2 seeds, normalized; viapoint-50: 1 seed,
@@ -8,7 +8,7 @@ normalized — CPU). A task without an entry falls back to its kinematic twin, t
 from __future__ import annotations
 
 #: task → algo → optimizer keyword arguments (sweep of 2026-12-13: 7–9 rates per step rule, 3 seeds,
-#: 100 updates, K = 10; the full grid is in notes/compare.md)
+#: 100 updates, K = 10; the grid is in docs/results.md §4)
 TUNED: dict[str, dict[str, dict]] = {
     "viapoint-kin-2": {"reinforce": {"alpha": 0.01, "step": "plain"},
                        "enac": {"alpha": 3e-5, "step": "plain"}},

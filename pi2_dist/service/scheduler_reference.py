@@ -1,6 +1,6 @@
 """The reference scheduler: the rules of :mod:`pi2_dist.service.scheduler` written plainly.
 
-Kept verbatim from before the indexed rewrite (issue 9) so that tests can check the fast
+Kept verbatim from before the indexed rewrite so that tests can check the fast
 :class:`~pi2_dist.service.scheduler.Scheduler` against it event by event. Not used by the service.
 """
 

@@ -5,7 +5,7 @@ The policy is PI²'s DMP with Gaussian exploration in parameter space, ``θ_k = 
 of one episode is ``ψ_k = ∇_θ log p(ε_k) = ε̄_k / σ²`` (``ε̄_k``: the draw, or with step noise the
 sum of the N draws). The return is the total cost of the executed parameters (gradient *descent*).
 
-Two step rules, both swept in the learning-rate sweep (docs: notes/compare.md):
+Two step rules, both swept in the learning-rate sweep (docs/results.md §4):
 
 - ``plain``:      ``θ ← θ − α ĝ``  (the textbook rule; α has the units of θ²/cost);
 - ``normalized``: ``θ ← θ − α σ_d ĝ / rms(ĝ)`` (each parameter moves α·σ on average; insensitive
