@@ -6,12 +6,11 @@ the learner rolls back and replays)."""
 from __future__ import annotations
 
 import sys
-import threading
 
 import numpy as np
 import pytest
 
-from support.fleet import KIN, TESTS, Fleet, audit, checkpoint_meta, costs, reference, wait_for
+from support.fleet import KIN, Fleet, audit, checkpoint_meta, costs, reference, wait_for
 
 LIAR = [sys.executable, "-m", "support.liar"]
 

@@ -21,7 +21,6 @@ import csv
 import dataclasses
 import hashlib
 import logging
-import math
 import os
 import queue
 import random

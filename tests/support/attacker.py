@@ -270,13 +270,15 @@ def flood(s, w: Watch, a, counts: Counter) -> list:
             s.put(keys.result(w.run, wid), data, congestion_control=BLOCK)
         counts["sent"] += 1
 
-    def go():
-        t0 = time.monotonic()
-        _paced(w, a, send)
-        counts["seconds"] = round(time.monotonic() - t0, 2)
-
-    _background(go)
+    _background(lambda: _timed(w, a, send, counts))
     return list(pubs.values())
+
+
+def _timed(w: Watch, a, send, counts: Counter) -> None:
+    """``send`` at the attack's pace (:func:`_paced`), recording how long it went on."""
+    t0 = time.monotonic()
+    _paced(w, a, send)
+    counts["seconds"] = round(time.monotonic() - t0, 2)
 
 
 def oversize(s, w: Watch, a, counts: Counter) -> list:
@@ -321,12 +323,7 @@ def params(s, w: Watch, a, counts: Counter) -> list:
               consolidation=zenoh.ConsolidationMode.NONE, timeout=2.0)
         counts["sent"] += 1
 
-    def go():
-        t0 = time.monotonic()
-        _paced(w, a, send)
-        counts["seconds"] = round(time.monotonic() - t0, 2)
-
-    _background(go)
+    _background(lambda: _timed(w, a, send, counts))
     return []
 
 
