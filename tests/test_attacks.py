@@ -29,6 +29,7 @@ import numpy as np
 import pytest
 
 from support import attacker as att
+from pi2_dist.learner.distributed import JOIN_EVERY, JOIN_LOG
 from support.fleet import KIN, Fleet, audit, checkpoint_meta, wait_for
 
 ATTACKER = [sys.executable, "-m", "support.attacker"]
@@ -358,14 +359,17 @@ def _many_ghosts(fleet, run: str, when: str):
     members = max(hit.workers_column())
     assert 1000 <= members <= 1024, members  # the cap held, and the ghosts did take their places
     joins = hit.log.count(" joined ")
-    assert joins < MANY // 20, joins  # joins beyond the first 32 are logged every 100th
+    # joins beyond the first JOIN_LOG are counted in a line at most every JOIN_EVERY s (the ghosts churn
+    # through the seats: a slow machine seats tens of thousands within the 60 s the run may take)
+    assert joins <= JOIN_LOG + 60 / JOIN_EVERY + 1, joins
     assert "worker w0 left" not in hit.log and "worker w1 left" not in hit.log
     missed = len(set(re.findall(r"worker (g\d+) missed its deadline", hit.log)))
     ratio = _say(f"{MANY} silent ghost tokens ({when}, K=24 reuse 0, --deadline {GHOST_DEADLINE})", twin, hit,
                  join_lines=joins, max_members=members, ghosts_that_missed_a_deadline=missed,
                  tokens_while_learner_ran=rep.get("tokens_while_learner_ran"))
-    # the ghosts hold tickets until backups or deadlines free them: measured x5.9-x6.8 mid-run and x9-x12
-    # declared before the learner, on 2 busy cores (x20-x26 mid-run and a stalled run before those rules)
+    # the ghosts hold tickets until backups or deadlines free them: measured x1.8-x8.1 mid-run and x5.5-x14
+    # declared before the learner, on 2 busy cores (x38-x69 before a ticket's clock started at its sending
+    # and a late newcomer kept its seat)
     assert ratio < 30, ratio
     _no_crash(fleet)
 

@@ -200,3 +200,44 @@ def test_a_revoked_rollout_goes_back_to_the_pool_and_known_rows_start_done():
     known = dict(s.done)
     s.begin(1, tuple(range(-1, 10)), known)
     assert s.pending == set(range(-1, 10)) - known.keys() and set(s.done) == set(known)
+
+
+def test_guarding_newcomers_tokens_that_never_deliver_do_not_hold_a_proven_worker_at_its_share():
+    """max_share 0.5 with newcomers guarded: a worker that has delivered and a stream of tokens that never do
+    (each gets a ticket, misses it and is given no more). The cap counts only workers that have delivered,
+    so the proven worker takes the update within a few deadlines instead of one ghost's ticket at a time."""
+    s = Scheduler(TASK, N, deadline_min=1.0, max_share=0.5, guard_newcomers=True)
+    s.worker_up(caps("a"))
+    s.begin(0, tuple(range(-1, 24)))
+    for t in s.assign(0.0):
+        assert s.accept(res(t), 0.01) is None
+    s.begin(1, tuple(range(-1, 24)))
+    for k in range(200):
+        s.worker_up(caps(f"g{k}", 1))
+    now, deadlines = 1.0, 0
+    while not s.complete and deadlines < 200:
+        for t in s.assign(now):
+            if t.worker == "a":
+                assert s.accept(res(t, update=1), now + 0.001) is None
+        now += 1.01  # past every open ticket's deadline: the ghosts' tickets expire
+        deadlines += 1
+        s.expire(now)
+    assert s.complete, f"{len(s.pending)} rollouts still pending after {deadlines} deadlines"
+    assert deadlines <= 6, deadlines
+    assert all(r.worker == "a" for r in s.done.values())
+
+
+def test_guarding_newcomers_a_newcomer_that_answers_late_is_not_ranked_behind_untried_tokens():
+    """A newcomer whose result arrives after its deadline (the learner was busy) is alive: it gets the next
+    tickets before tokens that were never tried, and with a deadline stretched to its measured speed."""
+    s = Scheduler(TASK, N, deadline_min=0.2, guard_newcomers=True)
+    s.worker_up(caps("honest"))
+    s.begin(0, (0,))
+    (t,) = s.assign(0.0)
+    assert t.worker == "honest"
+    s.expire(0.3)
+    assert s.accept(res(t), 0.5) == "late"
+    for k in range(50):
+        s.worker_up(caps(f"g{k:02d}"))
+    (again,) = s.assign(0.6)
+    assert again.worker == "honest" and again.deadline - again.issued > 0.2

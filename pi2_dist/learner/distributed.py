@@ -60,7 +60,9 @@ PARKED_MAX = 16384  # tokens waiting for a member's seat (beyond: refused, count
 CONCURRENCY_CAP = 1024  # advertised concurrency is read as at most this
 RESULT_RATE = 50.0  # results per second a member may send beyond one per ticket it was given
 RESULT_BURST = 64.0
-JOIN_LOG = 32  # joins logged one by one; after that, every 100th
+JOIN_LOG = 32  # joins logged one by one; after that, a count at most every JOIN_EVERY seconds
+JOIN_EVERY = 10.0
+RESTART_AFTER = 0.005  # s: a ticket sent later than this after it was issued has its clock started again
 
 
 class PoisonedUpdate(RuntimeError):
@@ -151,6 +153,7 @@ class DistributedLearner:
         self._rollback_to: int | None = None
         self._known: _Applied | None = None  # the applied update to run again after a rollback
         self._tokens: dict[str, str] = {}  # member -> the liveliness key it joined with
+        self._answered: set[str] = set()  # members that sent a result for a ticket of theirs, late or not
         self._parked: dict[str, tuple[keys.Capabilities, str]] = {}  # waiting for a seat, oldest first
         self._members: frozenset[str] = frozenset()  # read by the Zenoh result callback
         self._outcasts: frozenset[str] = frozenset()  # quarantined ids (the same)
@@ -160,6 +163,7 @@ class DistributedLearner:
         self._pick = random.Random(secrets.randbits(64))  # which idle worker checks (not predictable)
         self._queued_bytes = 0  # payload bytes of the results waiting in ``events``
         self._joins = 0
+        self._joins_logged = (0, 0.0)  # (joins, monotonic time) at the last count logged
         self._backups_logged = 0  # backup lines logged in the open update
         self._last_seat = 0.0
         self.session: zenoh.Session | None = None
@@ -317,7 +321,13 @@ class DistributedLearner:
         return w is not None and w.caps.waves
 
     def _send_assignments(self, tickets, now: float) -> None:
+        """One ``assign`` message per ticket. A ticket's clock starts when its message leaves: sending
+        a thousand of them (a large fleet, a flood of tokens) takes longer than a short deadline."""
         for t in tickets:
+            at = time.monotonic()
+            if at - now > RESTART_AFTER:
+                self.sched.restart(t, at)
+                now = at
             if t.backup_of is not None:
                 self._backups_logged += 1
                 if self._backups_logged <= 5:  # a few per update (a flood of tokens makes many copies)
@@ -380,6 +390,8 @@ class DistributedLearner:
             if self._other_job(obj):
                 return
             why = self.sched.accept(obj, now)
+            if why in (None, "late") and obj.worker in self._tokens:
+                self._answered.add(obj.worker)  # it computes: it keeps its seat at the member cap
             if why is not None:
                 self.rejects.add(why, f"result of {obj.worker} for update {obj.update} ticket {obj.ticket}", "result")
             else:
@@ -409,7 +421,7 @@ class DistributedLearner:
                 obj.drop()  # finalize the query now (the asker waits for it), not when GC gets to it
 
     # --- membership ------------------------------------------------------------------------------
-    def _member_up(self, caps: keys.Capabilities, key: str) -> None:
+    def _member_up(self, caps: keys.Capabilities, key: str, *, publish: bool = True) -> None:
         name = caps.worker
         if self.verifier.quarantined(name):
             self.rejects.add("quarantined", f"token of quarantined worker {name}", "liveliness")
@@ -430,13 +442,17 @@ class DistributedLearner:
         caps = dataclasses.replace(caps, concurrency=min(caps.concurrency, CONCURRENCY_CAP))
         self._tokens[name] = key
         self._buckets[name] = _Bucket(RESULT_RATE, RESULT_BURST)
-        self._members = frozenset(self._tokens)
+        if publish:
+            self._members = frozenset(self._tokens)
         self.sched.worker_up(caps)
         self._joins += 1
-        if self._joins <= JOIN_LOG or self._joins % 100 == 0:
+        now = time.monotonic()
+        if self._joins <= JOIN_LOG or now - self._joins_logged[1] >= JOIN_EVERY:
+            since = self._joins - self._joins_logged[0] - 1
             log.info("worker %s joined (%s, concurrency %d)%s%s", name, caps.kind, caps.concurrency,
                      "" if caps.supports(self.task.name) else f" but does not serve {self.task.name}",
-                     f" [{self._joins} joins so far]" if self._joins > JOIN_LOG else "")
+                     f" [{self._joins} joins so far, {since} not logged]" if self._joins > JOIN_LOG else "")
+            self._joins_logged = (self._joins, now)
 
     def _still_alive(self, key: str) -> bool:
         """Whether a liveliness token with exactly ``key`` is still declared on the network."""
@@ -449,34 +465,49 @@ class DistributedLearner:
             log.exception("liveliness query for %s failed", printable(key))
             return False
 
-    def _make_room(self) -> bool:
-        """At the member cap: forget a member that was given work and never delivered any (it missed a
-        deadline or lost to a backup) and holds none now. A member that has not had work yet keeps its
-        seat (an honest worker that has just joined must not lose it to a flood of tokens)."""
+    def _make_room(self, n: int = 1) -> int:
+        """At the member cap: forget up to ``n`` members that were given work and never answered any
+        (each missed a deadline or lost to a backup, and sent no result even late) and hold none now, in
+        one pass over the members; returns how many. A member that has not had work yet keeps its seat (an honest worker that has
+        just joined must not lose it to a flood of tokens). Their tokens wait for a seat again."""
+        checkers = {c.checker for c in self.checks.values()}
+        out = []
         for name in self._tokens:
             w = self.sched.workers.get(name)
-            if w is not None and w.rollouts == 0 and w.penalty > 0 and not self.sched.inflight(name) \
-                    and not any(c.checker == name for c in self.checks.values()):
-                key = self._tokens[name]
-                self._member_down(name, "was dropped (never delivered; the member cap is reached)", quiet=True)
-                if len(self._parked) < PARKED_MAX:  # its token is still there: it waits for a seat again
-                    self._parked[name] = (keys.parse_worker_token(key), key)
-                return True
-        return False
+            if w is not None and w.rollouts == 0 and w.penalty > 0 and name not in checkers \
+                    and name not in self._answered and not self.sched.inflight(name):
+                out.append(name)
+                if len(out) >= n:
+                    break
+        for name in out:
+            key = self._tokens[name]
+            self._member_down(name, "was dropped (never delivered; the member cap is reached)", quiet=True,
+                              publish=False)
+            if len(self._parked) < PARKED_MAX:
+                self._parked[name] = (keys.parse_worker_token(key), key)
+        if out:
+            self._members = frozenset(self._tokens)
+        return len(out)
 
     def _seat_parked(self) -> None:
-        """Give free or freeable seats to the tokens waiting longest (every second while any wait)."""
-        for _ in range(len(self._parked)):  # (a demoted member goes to the back: each waiting token once)
-            if not (self._parked and (len(self._tokens) < self.cfg.max_workers or self._make_room())):
-                break
-            name = next(iter(self._parked))
+        """Give free or freeable seats to the tokens waiting longest (every second while any wait); the
+        members a seat is freed from go to the back of the line (each waiting token is seen once)."""
+        line = list(self._parked)
+        free = self.cfg.max_workers - len(self._tokens)
+        if free < len(line):
+            free += self._make_room(len(line) - max(free, 0))
+        for name in line[:max(free, 0)]:
             caps, key = self._parked.pop(name)
-            self._member_up(caps, key)
+            self._member_up(caps, key, publish=False)
+        self._members = frozenset(self._tokens)
 
-    def _member_down(self, name: str, what: str, *, quiet: bool = False) -> None:
+    def _member_down(self, name: str, what: str, *, quiet: bool = False, publish: bool = True) -> None:
+        """``publish``: the callbacks' view of the members is rebuilt now (a batch rebuilds it once)."""
         self._tokens.pop(name, None)
         self._buckets.pop(name, None)
-        self._members = frozenset(self._tokens)
+        self._answered.discard(name)
+        if publish:
+            self._members = frozenset(self._tokens)
         pub = self._pubs.pop(keys.assign(self.run_id, name), None)
         if pub is not None:
             try:
@@ -678,6 +709,7 @@ class DistributedLearner:
         while True:
             if self._rollback_to is not None:  # the open update is void: assign nothing more of it
                 return
+            self._drain_ready()  # a result that came in while the learner was busy counts before its deadline is judged
             now = time.monotonic()
             for t in self.sched.expire(now):
                 log.warning("worker %s missed its deadline for %d rollouts of update %d; reassigning",
@@ -716,6 +748,17 @@ class DistributedLearner:
     def _drain(self, timeout: float) -> None:
         """Handle what arrived: membership first (a result needs its worker known), then queries and
         results; wait up to ``timeout`` s for the first event when none is there."""
+        if self._drain_ready():
+            return
+        try:
+            kind, obj, size = self.events.get(timeout=timeout)
+        except queue.Empty:
+            return
+        self._queued_bytes -= size
+        self._handle(kind, obj, time.monotonic())
+
+    def _drain_ready(self) -> bool:
+        """Handle everything queued, without waiting; whether there was anything."""
         got = False
         for q in (self.control, self.param_queries, self.events):
             while True:
@@ -731,13 +774,7 @@ class DistributedLearner:
                     self._handle(item[0], item[1], time.monotonic())
                 else:
                     self._handle(*item, time.monotonic())
-        if not got:
-            try:
-                kind, obj, size = self.events.get(timeout=timeout)
-            except queue.Empty:
-                return
-            self._queued_bytes -= size
-            self._handle(kind, obj, time.monotonic())
+        return got
 
     def _tell(self, b):
         rows = self.sched.rows()

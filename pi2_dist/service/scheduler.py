@@ -125,7 +125,7 @@ class Scheduler:
       open update is exactly one of pending, done or covered, so voiding a ticket puts back just its
       indices left uncovered (the reference recomputes this over all tickets);
     - ``_deadlines`` a heap of (deadline, ticket id) of issued tickets, entries of closed tickets
-      dropped lazily when they reach the top;
+      (and the first entry of a restarted ticket) dropped lazily when they reach the top;
     - ``_queue`` a heap of (batch position, index) holding exactly :attr:`pending`;
     - ``_penalized`` the workers whose ``penalty`` > 0 (suspects), ``_suspects`` the active tickets that
       may get a backup: neither a backup nor backed, of a penalized worker (both kept up to date by
@@ -142,7 +142,8 @@ class Scheduler:
         slack: a ticket's deadline is at least ``slack × n × (measured seconds per rollout)``.
         rollout_time: expected seconds per rollout before any is measured (robots: the movement).
         max_share: no worker holds (in flight plus done) more than this fraction of an update's
-            rollouts while another worker could take them (1.0: no cap).
+            rollouts while another worker could take them (1.0: no cap); with ``guard_newcomers``,
+            another worker that has delivered.
         guard_newcomers: a worker that has not delivered a rollout yet is a newcomer: while workers
             that have are at hand, at most as many newcomers as them get tickets at once, after them,
             and a newcomer's tickets are suspects (backed up on an idle proven worker once nothing is
@@ -355,17 +356,22 @@ class Scheduler:
                 fresh_ones = [w for w in cands if w.rollouts == 0]
                 self._rotation = (self._rotation + 1) % max(1, len(fresh_ones))
                 fresh_ones = fresh_ones[self._rotation:] + fresh_ones[:self._rotation]
-                fresh_ones.sort(key=lambda w: w.penalty > 0)  # (a stable sort keeps the rotation)
+                fresh_ones.sort(key=lambda w: (w.penalty > 0, w.est is None))  # (a stable sort keeps the rotation;
+                # one that has answered a ticket of its own, even late, before the untried)
                 cands = proven + fresh_ones[:len(proven)]
         if not cands:
             return []
         inflight = self._inflight
         free = {w.caps.worker: w.caps.concurrency - inflight.get(w.caps.worker, 0) for w in cands}
         if self.guard_newcomers:  # proven workers first: the even split's rounding favours them
-            cands.sort(key=lambda w: (w.rollouts == 0, w.penalty > 0, inflight.get(w.caps.worker, 0), w.caps.worker))
+            cands.sort(key=lambda w: (w.rollouts == 0, w.penalty > 0, w.est is None, inflight.get(w.caps.worker, 0),
+                                      w.caps.worker))
         else:
             cands.sort(key=lambda w: (inflight.get(w.caps.worker, 0), w.caps.worker))
-        cap = math.ceil(self.max_share * len(self.order)) if len(cands) > 1 else len(self.order)
+        # the cap holds while another worker could take the rollouts; guarding newcomers, only one that has
+        # delivered counts (a flood of tokens that never deliver must not keep the proven worker at its share)
+        takers = sum(1 for w in cands if w.rollouts > 0) if self.guard_newcomers else len(cands)
+        cap = math.ceil(self.max_share * len(self.order)) if takers > 1 else len(self.order)
         shares = self._shares(cands, free, cap)
         if not any(shares):  # every candidate holds its share already: the cap yields rather than stall
             shares = self._shares(cands, free, len(self.order))
@@ -456,7 +462,7 @@ class Scheduler:
         late = []
         while heap and now > heap[0][0]:
             t = self.tickets.get(heapq.heappop(heap)[1])
-            if t is not None and t.state == "active":
+            if t is not None and t.state == "active" and now > t.deadline:  # (a restarted ticket: its later entry)
                 late.append(t)
         if not late:
             return late
@@ -466,6 +472,15 @@ class Scheduler:
             self.stats.expired += 1
         self._void(late)
         return late
+
+    def restart(self, t: Ticket, now: float) -> None:
+        """Start an active ticket's clock again at ``now``, its deadline as far ahead as when it was
+        issued (its assignment leaves the learner only now)."""
+        if t.state != "active" or now <= t.issued:
+            return
+        t.deadline += now - t.issued
+        t.issued = now
+        heapq.heappush(self._deadlines, (t.deadline, t.ticket))
 
     def _missed(self, worker: str, now: float) -> None:
         w = self.workers.get(worker)
@@ -537,6 +552,9 @@ class Scheduler:
             return "duplicate" if same else "conflict"
         if t.state == "voided":
             self.stats.late += 1
+            if self.guard_newcomers and w is not None and w.rollouts == 0 and tuple(r.indices) == t.indices:
+                w.penalty = 0  # a newcomer that answers its own ticket, even late, is no silent token: it is not
+                # ranked behind untried ones (its measured speed lengthens its next deadline)
             return "late"
         if tuple(r.indices) != t.indices:
             return "mismatch"
