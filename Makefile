@@ -18,7 +18,9 @@ install: $(STAMP)
 run: $(STAMP)
 	$(BIN)/pi2 local --task viapoint-10 --workers 2 --updates 100 --rollouts 10 --seed 0 --out runs/viapoint-10
 
+# the layering contracts of pyproject.toml ([tool.importlinter]), then the tests
 test: $(STAMP)
+	$(BIN)/lint-imports
 	$(BIN)/python -m pytest -q
 
 test-all: $(STAMP)

@@ -19,9 +19,9 @@ from pathlib import Path
 
 import zenoh
 
-from pi2_dist.service import keys
-from pi2_dist.service.secure import client_config, make_certs, router_config
-from pi2_dist.service.session import free_port
+from pi2_dist.protocol import keys
+from pi2_dist.transport.secure import client_config, make_certs, router_config
+from pi2_dist.transport.session import free_port
 
 ROUTER = "import sys, zenoh\ns = zenoh.open(zenoh.Config.from_file(sys.argv[1]))\nprint('up', flush=True)\nsys.stdin.read()\ns.close()\n"
 

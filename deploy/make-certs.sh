@@ -23,7 +23,7 @@
 #
 # Re-running keeps the CA and every existing certificate and password, and rewrites users.txt,
 # acl.json5 and the configs. Keys, passwords and configs are mode 600: never commit them
-# (deploy/.gitignore). The access control is written by pi2_dist/service/secure.py (python3 >= 3.10,
+# (deploy/.gitignore). The access control is written by pi2_dist/transport/secure.py (python3 >= 3.10,
 # standard library only; PYTHON= picks the interpreter).
 set -euo pipefail
 export LC_ALL=C  # byte-wise character classes in the id and SAN checks
@@ -157,7 +157,7 @@ done
 rm -f ca.srl
 [[ -d workers ]] && [[ -z "$(ls -A workers)" ]] && rmdir workers
 
-WORKERS=()  # every issued worker id, sorted byte-wise (as pi2_dist.service.secure.CertFiles lists them)
+WORKERS=()  # every issued worker id, sorted byte-wise (as pi2_dist.transport.secure.CertFiles lists them)
 for d in workers/*/; do d="${d%/}"; WORKERS+=("${d#workers/}"); done
 if [[ ${#WORKERS[@]} -gt 0 ]]; then mapfile -t WORKERS < <(printf '%s\n' "${WORKERS[@]}" | sort); fi
 ROLE_DIRS=(router learner ${WORKERS[@]+"${WORKERS[@]/#/workers/}"})
@@ -168,8 +168,8 @@ for d in "${ROLE_DIRS[@]}"; do cp ca.pem "$d/ca.pem"; done
     for d in "${ROLE_DIRS[@]}"; do printf '%s:%s\n' "$(cat "$d/user")" "$(cat "$d/password")"; done
 } >router/users.txt.new
 mv router/users.txt.new router/users.txt
-PYTHONPATH="$ROOT${PYTHONPATH:+:$PYTHONPATH}" "$PY" -m pi2_dist.service.secure acl ${WORKERS[@]+"${WORKERS[@]}"} \
-    >router/acl.json5.new || die "could not write the access control ($PY -m pi2_dist.service.secure failed)"
+PYTHONPATH="$ROOT${PYTHONPATH:+:$PYTHONPATH}" "$PY" -m pi2_dist.transport.secure acl ${WORKERS[@]+"${WORKERS[@]}"} \
+    >router/acl.json5.new || die "could not write the access control ($PY -m pi2_dist.transport.secure failed)"
 mv router/acl.json5.new router/acl.json5
 
 for d in "${ROLE_DIRS[@]}"; do

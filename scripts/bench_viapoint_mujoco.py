@@ -17,8 +17,8 @@ import time
 import numpy as np
 
 from pi2_dist.core import registry
-from pi2_dist.worker.execute import rollout_params
-from pi2_dist.worker.mjsim import quiet_mujoco_log
+from pi2_dist.sim.execute import rollout_params
+from pi2_dist.sim.mjsim import quiet_mujoco_log
 
 
 def best_rate(fn, K: int, repeats: int, min_time: float) -> tuple[float, float]:

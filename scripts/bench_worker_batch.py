@@ -20,7 +20,7 @@ import numpy as np
 import tasks.viapoint as vp
 from pi2_dist.core import registry
 from pi2_dist.core.dmp import DMP
-from pi2_dist.worker.execute import rollout_params, run_rollouts
+from pi2_dist.sim.execute import rollout_params, run_rollouts
 
 
 def best_us(fn, number: int, repeat: int = 3) -> float:

@@ -16,7 +16,7 @@ import time
 
 import zenoh
 
-from pi2_dist.service.session import free_port, make_config
+from pi2_dist.transport.session import free_port, make_config
 
 BLOCK = zenoh.CongestionControl.BLOCK
 

@@ -65,8 +65,8 @@ def alive(pid: int) -> bool:
 def reference(task: str, updates: int, rollouts: int, seed: int):
     """In-process curve costs and the number of rollouts of each update."""
     from pi2_dist.core import registry
-    from pi2_dist.learner.algos import make_optimizer
-    from pi2_dist.worker.execute import run_batch
+    from pi2_dist.optim.factory import make_optimizer
+    from pi2_dist.sim.execute import run_batch
 
     t = registry.make(task)
     opt = make_optimizer("pi2", t, n_updates=updates, n_rollouts=rollouts, n_reuse=min(5, rollouts - 1), seed=seed,

@@ -11,7 +11,7 @@ import time
 import numpy as np
 
 from pi2_dist.core import registry
-from pi2_dist.core.optimizer import PI2
+from pi2_dist.optim.optimizer import PI2
 from pi2_dist.learner.inprocess import run_inprocess
 
 

@@ -185,9 +185,9 @@ class PhantomGains(Task):
         return mujoco.MjModel.from_xml_string(self.xml(condition))
 
     def simulators(self) -> list:
-        """One :class:`~pi2_dist.worker.mjsim.Simulator` per condition."""
+        """One :class:`~pi2_dist.sim.mjsim.Simulator` per condition."""
         if self._sim is None:
-            from pi2_dist.worker.mjsim import Simulator
+            from pi2_dist.sim.mjsim import Simulator
 
             self._sim = [Simulator(self.model(c)) for c in CONDITIONS]
         return self._sim

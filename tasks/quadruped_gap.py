@@ -3,7 +3,7 @@
 Model: :mod:`tasks.quadruped_model` (MJCF generated in code; loads offline). Policy: one DMP per
 joint (12 DOF), its output is the target of the joint's PD position servo; the servos' torque is
 clamped to ±8 Nm. The DMP runs at ``dt = 10 ms`` for 1 s; MuJoCo steps at 2 ms (the target is held
-for 5 steps), open loop, batched with :class:`pi2_dist.worker.mjsim.Simulator`.
+for 5 steps), open loop, batched with :class:`pi2_dist.sim.mjsim.Simulator`.
 
 The hand-made start (:func:`hand_jump`): a crouch-then-extend profile as keyframes of the hip and knee
 targets (front and hind legs separately), linearly interpolated at 10 ms; θ₀ is the least-squares fit
@@ -152,7 +152,7 @@ class QuadrupedGap(Task):
 
     def simulator(self):
         if self._sim is None:
-            from pi2_dist.worker.mjsim import Simulator
+            from pi2_dist.sim.mjsim import Simulator
 
             self._sim = Simulator(self.model())
         return self._sim

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from pi2_dist.learner.rundir import read_curve
+from pi2_dist.optim.rundir import read_curve
 
 
 def _plt():

@@ -13,7 +13,7 @@ recorded at the policy times ``(t+1)·dt``, the DMP's convention, so the 300 ms 
 state after 150 simulation steps. ``substeps=1`` gives the 2 ms policy (N = 250) instead.
 
 Execution is open loop: the whole control sequence is known from θ, so batches run in
-``mujoco.rollout`` (:mod:`pi2_dist.worker.mjsim`); ``execute(..., reference=True)`` runs the plain
+``mujoco.rollout`` (:mod:`pi2_dist.sim.mjsim`); ``execute(..., reference=True)`` runs the plain
 step loop, bitwise equal. Diverged rollouts (non-finite state, MuJoCo warnings) come back with
 ``ok = False`` and NaN signals.
 """
@@ -65,12 +65,12 @@ class MuJoCoViaPointArm(ViaPointArmBase):
 
     # --- simulation -------------------------------------------------------------------------
     def simulator(self):
-        """The task's :class:`~pi2_dist.worker.mjsim.Simulator` (built on first use)."""
+        """The task's :class:`~pi2_dist.sim.mjsim.Simulator` (built on first use)."""
         with self._lock:
             if self._sim is None:
                 import mujoco
 
-                from pi2_dist.worker.mjsim import Simulator
+                from pi2_dist.sim.mjsim import Simulator
 
                 self._sim = Simulator(mujoco.MjModel.from_xml_string(self.xml))
                 self._state0 = self._sim.initial_state(qpos=self._dmp.y0)

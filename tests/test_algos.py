@@ -7,15 +7,15 @@ import numpy as np
 import pytest
 
 from pi2_dist.core import registry
-from pi2_dist.core.algos import ALGOS, NO_REUSE
-from pi2_dist.core.algos.base import episode_costs, episode_weights
-from pi2_dist.core.algos.enac import enac_natural_gradient
-from pi2_dist.core.algos.reinforce import reinforce_gradient
+from pi2_dist.optim import ALGOS, NO_REUSE
+from pi2_dist.optim.base import episode_costs, episode_weights
+from pi2_dist.optim.enac import enac_natural_gradient
+from pi2_dist.optim.reinforce import reinforce_gradient
 from pi2_dist.core.noise import EVAL_INDEX
-from pi2_dist.core.optimizer import Batch, CurveRow, TellError
-from pi2_dist.learner.algos import algo_names, make_optimizer
+from pi2_dist.optim.optimizer import Batch, CurveRow, TellError
+from pi2_dist.optim.factory import algo_names, make_optimizer
 from pi2_dist.learner.inprocess import run_inprocess, step
-from pi2_dist.worker.execute import rollout_params, run_batch
+from pi2_dist.sim.execute import rollout_params, run_batch
 
 NEW = [a for a in ALGOS if a != "pi2"]
 

@@ -308,7 +308,7 @@ def test_oversized_results_are_refused_and_memory_stays_bounded(fleet):
     """64 MiB + 1 B passes the links (their limit is 64 MiB + 64 KiB, room for key and headers) and is refused by
     the learner: before copying it on a key without a token, by the codec's size check on a member's key. A
     payload beyond the links' limit never reaches the learner at all (a link drops it)."""
-    from pi2_dist.service.session import MAX_MESSAGE_SIZE
+    from pi2_dist.transport.session import MAX_MESSAGE_SIZE
 
     ep = _honest(fleet, delay="0.02")
     twin = _learn(fleet, ep, "twin7", updates=50)

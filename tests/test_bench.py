@@ -68,7 +68,7 @@ def test_batch_noise_bitwise_equal_reference(mode):
 
 def test_rollout_params_bitwise_equal_reference():
     from pi2_dist.core import registry
-    from pi2_dist.worker.execute import rollout_params, rollout_params_reference
+    from pi2_dist.sim.execute import rollout_params, rollout_params_reference
 
     task = registry.make("viapoint-kin-10")
     theta = np.random.default_rng(0).standard_normal((10, 10)) * 100

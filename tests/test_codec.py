@@ -9,8 +9,8 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from pi2_dist.service import codec, keys
-from pi2_dist.service.codec import CodecError, decode, encode
+from pi2_dist.protocol import codec, keys
+from pi2_dist.protocol.codec import CodecError, decode, encode
 
 
 def job(**kw):

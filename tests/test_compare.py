@@ -7,10 +7,10 @@ from pathlib import Path
 
 import pytest
 
-from pi2_dist.core.optimizer import CurveRow
-from pi2_dist.learner.compare import CompareConfig, first_below, markdown_table, run_compare, stays_below
-from pi2_dist.learner.sweep import SweepConfig, run_sweep
-from pi2_dist.learner.tuned import tuned_params
+from pi2_dist.optim.optimizer import CurveRow
+from pi2_dist.experiments.compare import CompareConfig, first_below, markdown_table, run_compare, stays_below
+from pi2_dist.experiments.sweep import SweepConfig, run_sweep
+from pi2_dist.optim.tuned import tuned_params
 
 PI2 = [sys.executable, "-m", "pi2_dist.cli"]
 ALL = ("pi2", "pi2-cma", "pibb", "cma-es", "reinforce", "enac")
@@ -47,7 +47,7 @@ def test_short_comparison_writes_summary_runs_and_plots(tmp_path):
     table = markdown_table([doc])
     assert table.count("\n") == 1 + len(ALL) and "| viapoint-kin-2 | enac | not reached (> 40) | — |" in table
     assert "(25) |" in table  # cost at the equal budget: PI²'s 10 + 3·5 rollouts
-    from pi2_dist.plots import plot_dirs
+    from pi2_dist.experiments.plots import plot_dirs
 
     files = plot_dirs([tmp_path, tmp_path / "pi2" / "seed0"], tmp_path / "img", name="t")
     names = {f.name for f in files}

@@ -23,7 +23,7 @@ import pytest
 import zenoh
 
 from pi2_dist.core import registry
-from pi2_dist.service.secure import RX_MAX_MESSAGE_SIZE, acl_config
+from pi2_dist.transport.secure import RX_MAX_MESSAGE_SIZE, acl_config
 
 DEPLOY = Path(__file__).resolve().parents[1] / "deploy"
 PI2 = Path(sys.executable).with_name("pi2")
@@ -55,7 +55,7 @@ def test_the_message_size_cap_holds_on_a_link(tmp_path):
     message of the codec's cap arrives, a bigger one is dropped (a router and two clients on loopback)."""
     import threading
 
-    from pi2_dist.service.codec import MAX_MESSAGE_BYTES
+    from pi2_dist.protocol.codec import MAX_MESSAGE_BYTES
 
     ep = f"tcp/127.0.0.1:{_free_port()}"
     router = zenoh.Config.from_file(str(DEPLOY / "zenoh" / "router.json5"))
@@ -87,7 +87,7 @@ def test_the_message_size_cap_holds_on_a_link(tmp_path):
 
 
 def _free_port() -> int:
-    from pi2_dist.service.session import free_port
+    from pi2_dist.transport.session import free_port
 
     return free_port()
 

@@ -89,7 +89,7 @@ def test_integrate_matches_reference(D):
 
 def test_integrate_matches_reference_on_the_tasks():
     from pi2_dist.core import registry
-    from pi2_dist.worker.execute import rollout_params
+    from pi2_dist.sim.execute import rollout_params
 
     for name in ("viapoint-kin-2", "viapoint-kin-10", "viapoint-kin-50", "viapoint-10", "phantom-gains",
                  "quadruped-gap"):
@@ -213,7 +213,7 @@ def test_worker_batch_fast_matches_reference_paths(name, monkeypatch):
     """run_rollouts with every fast path against the same batch with the reference paths swapped in."""
     import tasks.viapoint as vp
     from pi2_dist.core import registry
-    from pi2_dist.worker.execute import run_rollouts
+    from pi2_dist.sim.execute import run_rollouts
 
     task = registry.make(name)
     kw = dict(run_seed=1, update=2, theta=task.initial_theta() + 30.0, sigma=task.sigma0(), noise_mode="step",

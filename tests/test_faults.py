@@ -1,7 +1,7 @@
 """Faults survived, measured: real `pi2` processes, real Zenoh on loopback, every run audited
 against the calm in-process run — curve bit-identical, no update lost, every ``(update, index)`` of
 rollouts.csv exactly once (:func:`support.fleet.audit`). Scenarios live in :mod:`support.scenarios`
-(shared with ``scripts/faults_table.py``). Already covered in test_service.py and not repeated here:
+(shared with ``tests/support/faults_table.py``). Already covered in test_service.py and not repeated here:
 a worker SIGKILLed, the router restarted mid-run, a worker that never delivers."""
 
 from __future__ import annotations
@@ -47,7 +47,7 @@ def test_worker_joining_mid_update_fetches_the_open_job(tmp_path):
 
 def test_diverging_rollouts_are_left_out_and_the_run_goes_on(tmp_path):
     from pi2_dist.core import registry
-    from pi2_dist.learner.algos import make_optimizer
+    from pi2_dist.optim.factory import make_optimizer
     from pi2_dist.learner.inprocess import run_inprocess
 
     o = scenarios.diverging_rollouts(tmp_path, updates=12, rollouts=8, seed=1)

@@ -30,8 +30,8 @@ import zenoh
 from hypothesis import HealthCheck, Phase, given, settings
 from hypothesis import strategies as st
 
-from pi2_dist.service import codec, keys
-from pi2_dist.service.codec import CodecError, decode, encode
+from pi2_dist.protocol import codec, keys
+from pi2_dist.protocol.codec import CodecError, decode, encode
 from support.fleet import KIN, Fleet, audit, checkpoint_meta, updates_done, wait_for
 
 # --- offline: the codec -------------------------------------------------------------------------------

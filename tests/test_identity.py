@@ -1,7 +1,7 @@
 """One identity per worker, bound to its worker id, over real certificates, routers and sessions.
 
 ``deploy/make-certs.sh --workers`` issues worker ``<id>`` a certificate (CN ``pi2-worker-<id>``), a
-user and a password; the router's ACL (:func:`pi2_dist.service.secure.acl_config`) lets that
+user and a password; the router's ACL (:func:`pi2_dist.transport.secure.acl_config`) lets that
 identity publish only its own results, hold only its own liveliness tokens and subscribe only to its
 own assignments. Revoking an identity locks it out at the router's next start, an expiring
 certificate closes its link, and each link carries a codec-sized message and nothing bigger. Each
@@ -25,12 +25,12 @@ from pathlib import Path
 import pytest
 import zenoh
 
-from pi2_dist.service import codec, keys
-from pi2_dist.service.secure import (
+from pi2_dist.protocol import codec, keys
+from pi2_dist.transport.secure import (
     RX_MAX_MESSAGE_SIZE, CertFiles, SecureSetupError, acl_config, client_config, make_certs, router_config,
     secure_local_configs,
 )
-from pi2_dist.service.session import free_port
+from pi2_dist.transport.session import free_port
 from test_security import BLOCK, Inbox, Router, _open, _refused
 
 pytestmark = pytest.mark.skipif(shutil.which("openssl") is None, reason="make-certs.sh needs openssl")
@@ -465,7 +465,7 @@ def test_a_secured_link_carries_a_codec_sized_message_and_no_more(net):
 def test_local_workers_run_under_their_own_identities_across_a_restart(tmp_path):
     """``pi2 local --secure``'s plumbing: every local worker id, restarts included, has an identity,
     and each worker process connects with its own (the router would drop a token under another id)."""
-    from pi2_dist.service.local import LocalWorkers, local_worker_ids, start_router, stop_processes
+    from pi2_dist.supervisor.local import LocalWorkers, local_worker_ids, start_router, stop_processes
 
     ids = local_worker_ids(2, restarts=1)
     assert ids == ["local-0", "local-0-r1", "local-1", "local-1-r1"]

@@ -1,5 +1,5 @@
 """Worker tokens and names from a hostile peer: :func:`keys.parse_worker_token` returns
-:class:`~pi2_dist.service.keys.Capabilities` or raises :class:`~pi2_dist.service.keys.KeyError_`,
+:class:`~pi2_dist.protocol.keys.Capabilities` or raises :class:`~pi2_dist.protocol.keys.KeyError_`,
 never anything else (the learner's liveliness callback counts and ignores a KeyError_; any other
 exception was a crash of that callback), and :func:`keys.printable` is what reaches a log line."""
 
@@ -9,8 +9,8 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from pi2_dist.service import keys
-from pi2_dist.service.keys import Capabilities, KeyError_, parse_worker_token, printable, worker_token
+from pi2_dist.protocol import keys
+from pi2_dist.protocol.keys import Capabilities, KeyError_, parse_worker_token, printable, worker_token
 
 HEAD = "pi2/v1/worker/"
 GOOD = HEAD + "w-1/kind=sim/concurrency=8/tasks=viapoint-kin-2,viapoint-2/noise=seed/waves=1"

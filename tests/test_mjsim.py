@@ -4,7 +4,7 @@ import mujoco
 import numpy as np
 import pytest
 
-from pi2_dist.worker.mjsim import SimResult, Simulator, initial_state, quiet_mujoco_log
+from pi2_dist.sim.mjsim import SimResult, Simulator, initial_state, quiet_mujoco_log
 
 XML = """
 <mujoco>

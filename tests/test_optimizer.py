@@ -5,9 +5,9 @@ import pytest
 
 from pi2_dist.core import registry
 from pi2_dist.core.noise import EVAL_INDEX
-from pi2_dist.core.optimizer import PI2, TellError
+from pi2_dist.optim.optimizer import PI2, TellError
 from pi2_dist.learner.inprocess import run_inprocess, step
-from pi2_dist.worker.execute import run_batch
+from pi2_dist.sim.execute import run_batch
 
 
 def opt_for(name="viapoint-kin-2", **kw):
@@ -143,8 +143,8 @@ def test_prefetched_noise_gives_the_same_bits(algo):
     """The distributed learner regenerates an update's noise while the workers simulate
     (``prefetch``); θ and the curve must be what a plain ask/tell gives, bit for bit."""
     from pi2_dist.core import registry
-    from pi2_dist.learner.algos import make_optimizer
-    from pi2_dist.worker.execute import run_batch
+    from pi2_dist.optim.factory import make_optimizer
+    from pi2_dist.sim.execute import run_batch
 
     task = registry.make("viapoint-kin-2")
     runs = []

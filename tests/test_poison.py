@@ -12,7 +12,7 @@ from support.fleet import KIN, costs, reference
 def test_a_non_finite_theta_stops_the_run_unsaved_and_resume_continues_from_the_last_good_update(tmp_path):
     from pi2_dist.learner import checkpoint
     from pi2_dist.learner.distributed import LearnerConfig, PoisonedUpdate
-    from pi2_dist.service.local import run_local
+    from pi2_dist.supervisor.local import run_local
 
     U, K, seed = 8, 6, 4
     cfg = LearnerConfig(task=KIN, updates=U, rollouts=K, seed=seed, out=tmp_path / "run", progress=False)

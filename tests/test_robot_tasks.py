@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 from pi2_dist.core import registry
-from pi2_dist.worker.execute import rollout_params
+from pi2_dist.sim.execute import rollout_params
 
 ROBOT_TASKS = ("quadruped-gap", "phantom-gains")
 ROOT = Path(__file__).resolve().parents[1]
@@ -234,9 +234,9 @@ def test_render_writes_a_small_gif(tmp_path):
 @pytest.mark.parametrize("name", ROBOT_TASKS)
 def test_plot_run_draws_the_task_figures(name, tmp_path):
     pytest.importorskip("matplotlib")
-    from pi2_dist.core.optimizer import PI2
+    from pi2_dist.optim.optimizer import PI2
     from pi2_dist.learner.inprocess import run_inprocess
-    from pi2_dist.learner.rundir import write_curve
+    from pi2_dist.optim.rundir import write_curve
 
     t = registry.make(name)
     opt = PI2.for_task(t, n_updates=2, n_rollouts=4, n_reuse=2, seed=0)

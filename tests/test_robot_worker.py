@@ -19,9 +19,9 @@ import pytest
 import zenoh
 
 from pi2_dist.core import registry
-from pi2_dist.learner.algos import make_optimizer
+from pi2_dist.optim.factory import make_optimizer
 from pi2_dist.learner.inprocess import run_inprocess
-from pi2_dist.learner.rundir import read_curve
+from pi2_dist.optim.rundir import read_curve
 from pi2_dist.robot.confirm import confirm_key, pending_key
 from pi2_dist.robot.driver import Limits, Reference, check_reference
 from pi2_dist.robot.runner import cost_of
@@ -132,7 +132,7 @@ def test_limits_check_names_the_violation():
 def test_sim_robot_moves_in_real_time_and_the_task_cost_reads_its_signals():
     from pi2_dist.robot.runner import references
     from pi2_dist.robot.sim import SimRobot
-    from pi2_dist.service.codec import Job
+    from pi2_dist.protocol.codec import Job
 
     task = registry.make(ARM)
     job = Job("r", "e", 0, ARM, "pi2", 0, task.initial_theta(), task.sigma0(), "rollout", (-1, 0))

@@ -16,10 +16,10 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from pi2_dist.service import codec
-from pi2_dist.service.keys import Capabilities
-from pi2_dist.service.scheduler import Row, Scheduler, Ticket, WorkerState
-from pi2_dist.service.scheduler_reference import ReferenceScheduler
+from pi2_dist.protocol import codec
+from pi2_dist.protocol.keys import Capabilities
+from pi2_dist.learner.scheduler import Row, Scheduler, Ticket, WorkerState
+from support.scheduler_reference import ReferenceScheduler
 
 N = 5
 TASK = "viapoint-kin-2"

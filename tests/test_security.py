@@ -1,7 +1,7 @@
 """The secured Zenoh network (TLS + user/password + ACL) over real sessions on 127.0.0.1.
 
 A router runs in its own process (the Python zenoh package in ``mode: "router"``) with the config
-of :func:`pi2_dist.service.secure.router_config`; clients are real sessions in this process.
+of :func:`pi2_dist.transport.secure.router_config`; clients are real sessions in this process.
 """
 
 from __future__ import annotations
@@ -17,11 +17,11 @@ from pathlib import Path
 import pytest
 import zenoh
 
-from pi2_dist.service import keys
-from pi2_dist.service.secure import (
+from pi2_dist.protocol import keys
+from pi2_dist.transport.secure import (
     CertFiles, acl_config, client_config, make_certs, router_config, secure_local_configs,
 )
-from pi2_dist.service.session import free_port
+from pi2_dist.transport.session import free_port
 
 pytestmark = pytest.mark.skipif(shutil.which("openssl") is None, reason="make-certs.sh needs openssl")
 

@@ -16,10 +16,10 @@ from pathlib import Path
 import pytest
 
 from pi2_dist.core import registry
-from pi2_dist.learner.algos import make_optimizer
+from pi2_dist.optim.factory import make_optimizer
 from pi2_dist.learner.inprocess import run_inprocess
-from pi2_dist.learner.rundir import read_curve
-from pi2_dist.service.session import free_port
+from pi2_dist.optim.rundir import read_curve
+from pi2_dist.transport.session import free_port
 from support.fleet import Fleet, updates_done, wait_for
 
 PI2 = [sys.executable, "-m", "pi2_dist.cli"]
@@ -78,7 +78,7 @@ def test_local_matches_inprocess(tmp_path, workers):
 
 def test_other_algorithms_over_the_wire(tmp_path):
     """pi2-cma sends a covariance factor, cma-es explicit samples; both runs at once, each 2 workers."""
-    from pi2_dist.learner.algos import algo_names
+    from pi2_dist.optim.factory import algo_names
 
     algos = [a for a in ("pi2-cma", "cma-es") if a in algo_names()]
     if not algos:
@@ -147,7 +147,7 @@ def test_local_worker_restarts_are_bounded(tmp_path, caplog):
     left; when none is left the run stops with the reason."""
     import multiprocessing as mp
 
-    from pi2_dist.service.local import LocalWorkers, stop_processes
+    from pi2_dist.supervisor.local import LocalWorkers, stop_processes
 
     ws = LocalWorkers(mp.get_context("spawn"), 2, f"tcp/127.0.0.1:{free_port()}", tmp_path, restarts=1)
 
@@ -617,7 +617,7 @@ def test_a_first_wave_too_large_for_the_job_goes_out_as_assign_messages(tmp_path
     fleet must not make every worker decode every other worker's tickets); same curve either way."""
     from pi2_dist.learner import distributed
     from pi2_dist.learner.distributed import LearnerConfig
-    from pi2_dist.service.local import run_local
+    from pi2_dist.supervisor.local import run_local
 
     monkeypatch.setattr(distributed, "WAVE_MAX", 1)  # 2 workers: 2 tickets > 1
     sent = []
@@ -637,7 +637,7 @@ def test_a_worker_runs_its_first_wave_once_even_if_it_fetched_the_job_first():
     from the queryable: the broadcast's wave is still its to run (once), an altered copy's never."""
     import numpy as np
 
-    from pi2_dist.service import codec, keys
+    from pi2_dist.protocol import codec, keys
     from pi2_dist.worker.service import Worker, WorkerConfig
 
     job = codec.Job("r1", "e1", 3, KIN, "pi2", 7, np.zeros((2, 10)), np.ones(2), "rollout", (-1, 0, 1), False,
@@ -664,7 +664,7 @@ def test_a_result_against_another_job_copy_is_refused_and_its_ticket_sent_again_
     import numpy as np
 
     from pi2_dist.learner.distributed import LearnerConfig, prepare
-    from pi2_dist.service import codec, keys
+    from pi2_dist.protocol import codec, keys
 
     lr = prepare(LearnerConfig(task=KIN, updates=2, rollouts=2, seed=1, out=tmp_path / "run", progress=False,
                                reuse=0))

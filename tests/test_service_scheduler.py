@@ -5,9 +5,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from pi2_dist.service import codec
-from pi2_dist.service.keys import Capabilities
-from pi2_dist.service.scheduler import Scheduler
+from pi2_dist.protocol import codec
+from pi2_dist.protocol.keys import Capabilities
+from pi2_dist.learner.scheduler import Scheduler
 
 N = 5
 TASK = "viapoint-kin-2"

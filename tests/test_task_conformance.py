@@ -5,7 +5,7 @@ import pytest
 
 from pi2_dist.core import registry
 from pi2_dist.core.task import STATUSES
-from pi2_dist.worker.execute import rollout_params
+from pi2_dist.sim.execute import rollout_params
 
 NAMES = registry.names()
 

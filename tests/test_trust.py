@@ -85,7 +85,7 @@ def test_with_a_stolen_worker_credential_a_secured_run_keeps_the_honest_curve(tm
 
     if shutil.which("openssl") is None:
         pytest.fail("openssl is needed for the certificates (apt-get install openssl)")
-    from pi2_dist.service.secure import secure_local_configs
+    from pi2_dist.transport.secure import secure_local_configs
 
     sec = secure_local_configs(tmp_path / "secure", workers=("w0", "w1", "thief"))
     f = Fleet(tmp_path)

@@ -5,10 +5,10 @@ import numpy as np
 import pytest
 
 from pi2_dist.core import registry
-from pi2_dist.core.optimizer import PI2
+from pi2_dist.optim.optimizer import PI2
 from pi2_dist.learner.inprocess import curve_costs, run_inprocess
-from pi2_dist.worker.execute import rollout_params
-from pi2_dist.worker.mjsim import quiet_mujoco_log
+from pi2_dist.sim.execute import rollout_params
+from pi2_dist.sim.mjsim import quiet_mujoco_log
 from tasks import planar_arm
 from tasks.viapoint import ViaPointArmBase, forward_kinematics
 from tasks.viapoint_mujoco import MuJoCoViaPointArm, make
@@ -163,14 +163,14 @@ def test_another_process_computes_the_same_bits(arm10):
     code = (
         "import hashlib, numpy as np\n"
         "from pi2_dist.core import registry\n"
-        "from pi2_dist.worker.execute import run_rollouts\n"
+        "from pi2_dist.sim.execute import run_rollouts\n"
         "t = registry.make('viapoint-10')\n"
         "r = run_rollouts(t, run_seed=11, update=3, theta=np.full((10, 10), 5.0), sigma=t.sigma0(),\n"
         "                 noise_mode='rollout', indices=[-1, 0, 1, 2], threads=2)\n"
         "print(hashlib.sha256(r.q.tobytes() + r.phi.tobytes()).hexdigest())\n"
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, check=True)
-    from pi2_dist.worker.execute import run_rollouts
+    from pi2_dist.sim.execute import run_rollouts
 
     r = run_rollouts(arm10, run_seed=11, update=3, theta=np.full((10, 10), 5.0), sigma=arm10.sigma0(),
                      noise_mode="rollout", indices=[-1, 0, 1, 2], threads=1)

@@ -23,9 +23,10 @@ import pytest
 import zenoh
 
 from pi2_dist.core import registry
-from pi2_dist.service import codec, keys, session
-from pi2_dist.service.session import MAX_MESSAGE_SIZE, SessionConfigError, free_port, guarded, make_config
-from pi2_dist.worker import execute, service
+from pi2_dist.protocol import codec, keys
+from pi2_dist.transport import session
+from pi2_dist.transport.session import MAX_MESSAGE_SIZE, SessionConfigError, free_port, guarded, make_config
+from pi2_dist.sim import execute, service
 from pi2_dist.worker.service import ASSIGN_QUEUE_MAX, Worker, WorkerConfig
 
 KIN = "viapoint-kin-2"
@@ -286,7 +287,7 @@ def test_stale_assignments_are_still_skipped():
 
 # --- costs beyond the wire's bound ----------------------------------------------------------------------
 def test_costs_beyond_the_bound_are_reported_as_diverged_rows(monkeypatch):
-    from pi2_dist.worker import execute
+    from pi2_dist.sim import execute
 
     real = execute.run_rollouts
 
@@ -309,7 +310,7 @@ def test_costs_beyond_the_bound_are_reported_as_diverged_rows(monkeypatch):
 
 
 def test_costs_within_the_bound_pass_untouched():
-    from pi2_dist.worker import execute
+    from pi2_dist.sim import execute
 
     q, phi = np.random.default_rng(0).random((3, 5)) * 1e7, np.zeros(3)
     status, reason, mets = ["ok"] * 3, [""] * 3, {"m": np.ones(3)}

@@ -2,7 +2,7 @@
 
 Per update: ``b = opt.ask()``; θ goes out once (Ray: ``ray.put(b)``, one object shared by all actors;
 Pool: pickled with each of the W chunks); the batch's rollouts are split into W contiguous chunks, run
-with the very same :func:`~pi2_dist.worker.execute.run_batch` the workers use, gathered in batch
+with the very same :func:`~pi2_dist.sim.execute.run_batch` the workers use, gathered in batch
 order, and told to the same PI² optimizer. The learning curves of all modes are therefore equal bit
 for bit, which the report checks.
 
@@ -32,7 +32,7 @@ def _task(name: str):
 
 def run_chunk(task_name: str, batch, indices: tuple[int, ...]):
     """Rollouts ``indices`` of ``batch`` in this process → ``(q (n,N), phi (n,), status, metrics)``."""
-    from pi2_dist.worker.execute import run_batch
+    from pi2_dist.sim.execute import run_batch
 
     res = run_batch(_task(task_name), batch, list(indices), threads=1)
     return res.q, res.phi, list(res.status), res.metrics

@@ -25,7 +25,7 @@ import time
 from pathlib import Path
 
 from pi2_dist.learner import distributed as dist
-from pi2_dist.service import local as local_mode
+from pi2_dist.supervisor import local as local_mode
 
 from . import fake
 from .common import BenchConfig, TimedTell

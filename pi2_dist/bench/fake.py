@@ -6,7 +6,7 @@ its assignments (decoded and validated with the real codec), on a Zenoh session 
 client sessions against one router is slow: every new session's declarations reach all the others).
 Every session also subscribes to the run's job broadcast and decodes it for the first wave of
 assignments it carries (the fakes simulate nothing). An assignment of ``n`` rollouts is answered
-``n × rollout_s`` seconds later with a real, encoded :class:`~pi2_dist.service.codec.Result` (zero
+``n × rollout_s`` seconds later with a real, encoded :class:`~pi2_dist.protocol.codec.Result` (zero
 costs, status ``ok``) put with BLOCK congestion control, exactly as a worker would. A single sender
 thread per process keeps the replies on time without a thread per session.
 """
@@ -44,8 +44,8 @@ class FakeFleet:
         self.rejected = 0
 
     def open(self) -> None:
-        from pi2_dist.service import keys
-        from pi2_dist.service.session import make_config, open_session
+        from pi2_dist.protocol import keys
+        from pi2_dist.transport.session import make_config, open_session
 
         per = -(-len(self.ids) // self.max_sessions)  # fake workers per session
         for g in range(0, len(self.ids), per):
@@ -61,7 +61,7 @@ class FakeFleet:
                 self._decl.append(s.liveliness().declare_token(keys.worker_token(caps)))
 
     def _job_cb(self, session, mine: set[str]):
-        from pi2_dist.service import codec
+        from pi2_dist.protocol import codec
 
         def on_job(sample) -> None:
             data = sample.payload.to_bytes()
@@ -83,7 +83,7 @@ class FakeFleet:
             self._cv.notify()
 
     def _assign_cb(self, session, wid: str):
-        from pi2_dist.service import codec
+        from pi2_dist.protocol import codec
 
         def on_assign(sample) -> None:
             try:
@@ -99,8 +99,8 @@ class FakeFleet:
         return on_assign
 
     def _send(self, session, wid: str, a, t0: float) -> None:
-        from pi2_dist.service import codec, keys
-        from pi2_dist.service.session import put
+        from pi2_dist.protocol import codec, keys
+        from pi2_dist.transport.session import put
 
         n = len(a.indices)
         t1 = time.time()

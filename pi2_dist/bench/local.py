@@ -1,4 +1,4 @@
-"""``pi2 local`` measured through its Python API (:func:`pi2_dist.service.local.run_local`): a router,
+"""``pi2 local`` measured through its Python API (:func:`pi2_dist.supervisor.local.run_local`): a router,
 W worker processes and the learner over Zenoh on loopback, learner bookkeeping, files and update included.
 Verification runs at ``pi2 local``'s defaults (as a user runs it); :mod:`.verify` measures its cost."""
 
@@ -13,7 +13,7 @@ from collections import defaultdict
 from pathlib import Path
 
 from pi2_dist.learner.distributed import LearnerConfig
-from pi2_dist.service.local import run_local as pi2_local
+from pi2_dist.supervisor.local import run_local as pi2_local
 
 from .common import BenchConfig, Measurement, TimedTell, record
 from .timeline import Timeline

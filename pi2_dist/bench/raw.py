@@ -8,8 +8,8 @@ import time
 import numpy as np
 
 from pi2_dist.core import registry
-from pi2_dist.learner.algos import make_optimizer
-from pi2_dist.worker.execute import run_batch, run_rollouts
+from pi2_dist.optim.factory import make_optimizer
+from pi2_dist.sim.execute import run_batch, run_rollouts
 
 from .common import BenchConfig, Measurement, TimedTell, record
 

@@ -27,7 +27,7 @@ from pathlib import Path
 
 from pi2_dist.learner.distributed import LearnerConfig
 from pi2_dist.learner.verify import PROBATION, RATE
-from pi2_dist.service.local import run_local as pi2_local
+from pi2_dist.supervisor.local import run_local as pi2_local
 
 from .common import BenchConfig, Measurement, TimedTell, merge, record
 

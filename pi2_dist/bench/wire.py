@@ -17,14 +17,14 @@ from collections import Counter
 
 import numpy as np
 
-from pi2_dist.service import codec, keys
+from pi2_dist.protocol import codec, keys
 
 
 class WireMonitor:
     """Counts payload bytes on a run's keys: ``job``, ``assign``, ``result`` (and others)."""
 
     def __init__(self, connect: list[str], run_id: str) -> None:
-        from pi2_dist.service.session import make_config, open_session
+        from pi2_dist.transport.session import make_config, open_session
 
         self.bytes: Counter[str] = Counter()
         self.count: Counter[str] = Counter()

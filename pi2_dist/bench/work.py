@@ -9,7 +9,7 @@ import time
 import numpy as np
 
 from pi2_dist.core.dmp import DMP
-from pi2_dist.core.optimizer import PI2
+from pi2_dist.optim.optimizer import PI2
 
 
 def learner_work(n_dof: int = 50, n_basis: int = 10, rollouts: int = 10, n_steps: int = 250, *, reuse: int = 5,

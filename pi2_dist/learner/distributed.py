@@ -1,7 +1,7 @@
 """The learner over Zenoh (``pi2 learner``): an optimizer whose rollouts run on remote workers.
 
 Per update: ``opt.ask()`` → one job broadcast (θ, σ, seeds) → rollout indices assigned to the live
-workers (:mod:`pi2_dist.service.scheduler`) → results gathered, reassigning the share of any worker
+workers (:mod:`pi2_dist.learner.scheduler`) → results gathered, reassigning the share of any worker
 that dies or misses its deadline, and checked by recomputation (:mod:`pi2_dist.learner.verify`)
 → ``opt.tell()`` with rows in batch order → curve, rollouts and a checkpoint written. Zenoh callbacks
 only decode, validate and queue events (bounded queues; results of non-members and floods are refused
@@ -37,13 +37,13 @@ import zenoh
 from pi2_dist.core.noise import EVAL_INDEX
 from pi2_dist.core.task import Task
 from pi2_dist.learner import checkpoint
-from pi2_dist.learner.rundir import write_curve
+from pi2_dist.optim.rundir import write_curve
 from pi2_dist.learner.verify import PROBATION, RATE, Check, Verifier, same_rows
-from pi2_dist.service import codec, keys
-from pi2_dist.service.keys import printable
-from pi2_dist.service.scheduler import Row, Scheduler
-from pi2_dist.service.session import BLOCK, guarded, make_config, open_session
-from pi2_dist.worker.execute import report_rollouts, rollout_params
+from pi2_dist.protocol import codec, keys
+from pi2_dist.protocol.keys import printable
+from pi2_dist.learner.scheduler import Row, Scheduler
+from pi2_dist.transport.session import BLOCK, guarded, make_config, open_session
+from pi2_dist.sim.execute import report_rollouts, rollout_params
 
 log = logging.getLogger("pi2.learner")
 
@@ -1149,7 +1149,7 @@ def read_config(run_dir: Path) -> LearnerConfig:
 def prepare(cfg: LearnerConfig, *, resume: bool = False) -> DistributedLearner:
     """Task, optimizer (restored from ``cfg.out``'s checkpoint when resuming) and learner."""
     from pi2_dist.core import registry
-    from pi2_dist.learner.algos import make_optimizer
+    from pi2_dist.optim.factory import make_optimizer
 
     task = registry.make(cfg.task)
     opt = make_optimizer(cfg.algo, task, **cfg.optimizer_kw())

@@ -9,9 +9,9 @@ from collections.abc import Callable
 
 import numpy as np
 
-from pi2_dist.core.optimizer import CurveRow
+from pi2_dist.optim.optimizer import CurveRow
 from pi2_dist.core.task import Task
-from pi2_dist.worker.execute import run_batch
+from pi2_dist.sim.execute import run_batch
 
 
 def step(task: Task, opt, *, threads: int = 1) -> CurveRow:

@@ -23,8 +23,8 @@ import threading
 
 import msgpack
 
-from pi2_dist.service import keys
-from pi2_dist.service.session import guarded, put
+from pi2_dist.protocol import keys
+from pi2_dist.transport.session import guarded, put
 
 from .driver import Reference
 

@@ -459,7 +459,7 @@ def hello(argv: list[str] | None = None) -> int:
 
     import zenoh
 
-    from pi2_dist.service.session import make_config
+    from pi2_dist.transport.session import make_config
 
     env = os.environ
     ap = argparse.ArgumentParser(prog="python -m pi2_dist.robot.ros2", description=(
@@ -623,7 +623,7 @@ class Ros2Arm(RobotDriver):
     def _join(self) -> None:
         import zenoh
 
-        from pi2_dist.service.session import make_config
+        from pi2_dist.transport.session import make_config
 
         self.session = zenoh.open(make_config("client", connect=[self.connect]))
         zid = str(self.session.info.zid())

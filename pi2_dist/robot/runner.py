@@ -5,7 +5,7 @@
 seeds, the protocol, the learner are shared with simulation) and hands each assignment's rollouts
 here instead of to the simulator. Per rollout, one at a time:
 
-1. reference: ``θ + ε`` of the rollout (:func:`~pi2_dist.worker.execute.rollout_params`) through the
+1. reference: ``θ + ε`` of the rollout (:func:`~pi2_dist.sim.execute.rollout_params`) through the
    task's DMP gives joint targets ``q, q̇, q̈ (N,D)`` at the task's rate (a task may map its DMP
    output differently, e.g. to targets and gains, with a ``robot_reference(traj, k)`` method);
 2. limits: :func:`~pi2_dist.robot.driver.check_reference` against the driver's position, velocity
@@ -31,9 +31,9 @@ from dataclasses import dataclass
 import numpy as np
 import zenoh
 
-from pi2_dist.service import codec, keys
-from pi2_dist.service.session import guarded, put
-from pi2_dist.worker.execute import Stopwatch, rollout_params
+from pi2_dist.protocol import codec, keys
+from pi2_dist.transport.session import guarded, put
+from pi2_dist.sim.execute import Stopwatch, rollout_params
 
 from .driver import Aborted, Reference, RobotDriver, check_reference
 

@@ -29,9 +29,9 @@ import zenoh
 
 from pi2_dist.core import registry
 from pi2_dist.core.task import Task
-from pi2_dist.service import codec, keys
-from pi2_dist.service.session import BLOCK, guarded, make_config, open_session
-from pi2_dist.worker.execute import Stopwatch, report_rollouts
+from pi2_dist.protocol import codec, keys
+from pi2_dist.transport.session import BLOCK, guarded, make_config, open_session
+from pi2_dist.sim.execute import Stopwatch, report_rollouts
 
 log = logging.getLogger("pi2.worker")
 
@@ -353,7 +353,7 @@ def serve(cfg: WorkerConfig) -> int:
 def process_main(cfg: WorkerConfig, log_path: str | None = None, level: int = logging.INFO) -> None:
     """Entry point of a spawned worker process (``pi2 local``): logs to ``log_path``."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent stops us with SIGTERM
-    from pi2_dist.service.plugins import load_plugins
+    from pi2_dist.core.plugins import load_plugins
 
     load_plugins()  # the task modules the parent loaded from $PI2_PLUGINS
     handlers = [logging.FileHandler(log_path)] if log_path else None

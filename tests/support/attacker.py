@@ -2,7 +2,7 @@
 ``python -m support.attacker ATTACK ENDPOINT RUN [options]``.
 
 Each attack opens its own Zenoh client session (configured like the service's, through
-:func:`pi2_dist.service.session.make_config`) and runs in a process of its own, so its CPU and GIL do
+:func:`pi2_dist.transport.session.make_config`) and runs in a process of its own, so its CPU and GIL do
 not slow the learner under test. It prints ``up: ...`` once its tokens and subscriptions are declared,
 and ``attacker: {json}`` with what it did when it stops: after the learner of ``RUN`` has come and
 gone (it watches the learner's liveliness token), or after ``--max-seconds``, whichever is first.
@@ -43,8 +43,8 @@ import msgpack
 import numpy as np
 import zenoh
 
-from pi2_dist.service import codec, keys
-from pi2_dist.service.session import BLOCK, make_config
+from pi2_dist.protocol import codec, keys
+from pi2_dist.transport.session import BLOCK, make_config
 
 TASKS = "viapoint-kin-2"
 N_STEPS = 50  # time steps of viapoint-kin-2 (0.5 s at dt 0.01)

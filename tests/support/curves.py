@@ -73,13 +73,8 @@ def through_local(cases: list[tuple[str, str]], tmp: Path) -> dict[str, dict]:
 
 def registered() -> tuple[list[str], list[str]]:
     """Task and updater names, as ``pi2 tasks`` and ``pi2 run --help`` know them (read in a child)."""
-    code = ("import json; from pi2_dist.core import registry; from pi2_dist.learner.algos import algo_names; "
+    code = ("import json; from pi2_dist.core import registry; from pi2_dist.optim.factory import algo_names; "
             "print(json.dumps([registry.names(), algo_names()]))")
-    try:
-        from pi2_dist.optim import algo_names  # noqa: F401  (the layout after the move)
-        code = code.replace("pi2_dist.learner.algos", "pi2_dist.optim")
-    except ImportError:
-        pass
     out = subprocess.run([sys.executable, "-c", code], check=True, capture_output=True, text=True,
                          env={**os.environ, **ENV})
     tasks, algos = json.loads(out.stdout)

@@ -34,8 +34,8 @@ def env() -> dict[str, str]:
 def reference(task: str, updates: int, rollouts: int, seed: int, reuse: int | None = None) -> tuple[tuple[float, ...], dict]:
     """In-process curve costs and, per update, the rollout indices it ran (the calm run)."""
     from pi2_dist.core import registry
-    from pi2_dist.learner.algos import make_optimizer
-    from pi2_dist.worker.execute import run_batch
+    from pi2_dist.optim.factory import make_optimizer
+    from pi2_dist.sim.execute import run_batch
 
     import support.tasks  # noqa: F401  (registers the test-only tasks in this process)
 

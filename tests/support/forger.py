@@ -18,7 +18,7 @@ import time
 import numpy as np
 import zenoh
 
-from pi2_dist.service import codec, keys
+from pi2_dist.protocol import codec, keys
 
 
 def main(argv: list[str]) -> None:

@@ -26,7 +26,7 @@ def main(argv: list[str]) -> None:
     rest = argv[argv.index("--") + 1:]
     import numpy as np
 
-    import pi2_dist.worker.execute as ex
+    import pi2_dist.sim.execute as ex
 
     honest = ex.run_rollouts
 

@@ -2,7 +2,7 @@
 
 Each function runs one scenario in ``tmp`` and returns a :class:`Outcome`: what happened, the audit of
 the run directory against the calm in-process run (:func:`support.fleet.audit`) and the learner's wall
-time. The fault tests assert on them; ``scripts/faults_table.py`` runs each beside its undisturbed
+time. The fault tests assert on them; ``tests/support/faults_table.py`` runs each beside its undisturbed
 twin and prints the results table.
 """
 

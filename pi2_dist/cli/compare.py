@@ -1,0 +1,197 @@
+"""``pi2 compare`` (several updaters × seeds on one task), ``pi2 sweep`` (learning-rate grid of a
+baseline) and ``pi2 plot`` (redraw figures from run or compare directories)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import List, Optional
+
+import typer
+
+from pi2_dist.core.noise import NOISE_MODES
+from pi2_dist.optim.optimizer import ANNEALING
+
+from .common import fail, task_or_fail
+
+
+def _csv(text: str, what: str) -> list[str]:
+    items = [x.strip() for x in text.split(",") if x.strip()]
+    if not items:
+        fail(f"{what}: give a comma-separated list")
+    return items
+
+
+def _floats(text: str, what: str) -> tuple[float, ...]:
+    try:
+        vals = tuple(float(x) for x in _csv(text, what))
+    except ValueError:
+        fail(f"{what}: not a list of numbers: {text!r}")
+    if any(not v > 0 for v in vals):
+        fail(f"{what}: values must be positive")
+    return vals
+
+
+def _params(items: list[str], algos: list[str]) -> dict[str, dict]:
+    """``--set algo.key=value`` → ``{algo: {key: value}}`` (value as float when it parses)."""
+    out: dict[str, dict] = {}
+    for it in items:
+        head, eq, val = it.partition("=")
+        algo, dot, key = head.partition(".")
+        if not eq or not dot or not key:
+            fail(f"--set wants ALGO.KEY=VALUE, got {it!r}")
+        if algo not in algos:
+            fail(f"--set {it!r}: algorithm {algo!r} is not among --algos {','.join(algos)}")
+        try:
+            v: object = float(val)
+        except ValueError:
+            v = val
+        out.setdefault(algo, {})[key] = v
+    return out
+
+
+def _check_common(updates: int, rollouts: int, noise: str, annealing: str) -> None:
+    if updates < 1 or rollouts < 2:
+        fail(f"need updates >= 1 and rollouts >= 2 (got U={updates}, K={rollouts})")
+    if noise not in NOISE_MODES:
+        fail(f"unknown noise mode {noise!r}; known: {', '.join(NOISE_MODES)}")
+    if annealing not in ANNEALING:
+        fail(f"unknown annealing {annealing!r}; known: {', '.join(ANNEALING)}")
+
+
+def compare(
+    task: str = typer.Option(..., "--task", help="registered task name (see `pi2 tasks`)"),
+    algos: str = typer.Option("pi2,pi2-cma,pibb,cma-es,reinforce,enac", "--algos", help="comma-separated updaters"),
+    seeds: int = typer.Option(10, "--seeds", help="seeds 0 … N−1 per algorithm"),
+    first_seed: int = typer.Option(0, "--first-seed", help="first seed"),
+    updates: int = typer.Option(100, "--updates", "-U", help="updates per run"),
+    rollouts: int = typer.Option(10, "--rollouts", "-K", help="rollouts per update (all algorithms)"),
+    reuse: int = typer.Option(5, "--reuse", help="reused rollouts (PI², PI²-CMA, PI^BB; others use 0)"),
+    noise: str = typer.Option("rollout", "--noise", help=f"noise mode: {', '.join(NOISE_MODES)}"),
+    annealing: str = typer.Option("linear", "--annealing", help=f"σ schedule: {', '.join(ANNEALING)}"),
+    set_: List[str] = typer.Option([], "--set", help="override a setting: ALGO.KEY=VALUE (e.g. enac.alpha=0.3)"),
+    local_workers: int = typer.Option(0, "--local-workers", help="run through the service with W local workers (0: in-process)"),
+    threads: int = typer.Option(1, "--threads", help="simulation threads (in-process)"),
+    out: Path = typer.Option(..., "--out", help="output directory (compare.json, per-seed runs, plots)"),
+    plots: bool = typer.Option(True, "--plots/--no-plots", help="draw the figures into DIR"),
+) -> None:
+    """Run several updaters on one task (same DMP, rollouts and noise schedule); write compare.json."""
+    from pi2_dist.optim.factory import algo_names
+    from pi2_dist.experiments.compare import CompareConfig, run_compare
+
+    names = _csv(algos, "--algos")
+    unknown = [a for a in names if a not in algo_names()]
+    if unknown:
+        fail(f"unknown algorithm {unknown[0]!r}; known: {', '.join(algo_names())}")
+    _check_common(updates, rollouts, noise, annealing)
+    if seeds < 1 or first_seed < 0 or not 0 <= reuse < rollouts or local_workers < 0:
+        fail("need seeds >= 1, first seed >= 0, 0 <= reuse < rollouts, local workers >= 0")
+    task_or_fail(task)
+    cfg = CompareConfig(task=task, algos=tuple(names), seeds=tuple(range(first_seed, first_seed + seeds)),
+                        updates=updates, out=out, rollouts=rollouts, reuse=reuse, noise=noise, annealing=annealing,
+                        params=_params(set_, names), local_workers=local_workers, threads=threads)
+    try:
+        doc = run_compare(cfg, log=typer.echo)
+    except (RuntimeError, ValueError) as e:
+        fail(str(e))
+    typer.echo(summary_table(doc))
+    if plots:
+        _plot([out], out, None)
+
+
+def summary_table(doc: dict) -> str:
+    lines = [f"{doc['task']}: rollouts to < {100 * doc['threshold']['value']:g} cm "
+             "(median over seeds; first hit / stays below), final cost, final via error, wall time per run",
+             f"{'algo':<10} {'first hit':>14} {'stays':>14} {'final cost':>20} {'via [cm]':>14} {'wall [s]':>9}"]
+    for algo, a in doc["algos"].items():
+        def cell(r):
+            return (f"{r['median']:.0f} ({r['reached']}/{r['of']})" if r["median"] is not None
+                    else f"— ({r['reached']}/{r['of']})")
+        v = a["final_via_error"]
+        via = "—" if v["mean"] is None else f"{100 * v['mean']:.2f}±{100 * v['std']:.2f}"
+        fc = a["final_cost"]
+        cost = "—" if fc["mean"] is None else f"{fc['mean']:.4g}±{fc['std']:.3g}"
+        lines.append(f"{algo:<10} {cell(a['rollouts_to_threshold']):>14} {cell(a['rollouts_to_stay']):>14} "
+                     f"{cost:>20} {via:>14} {a['wall_s']['mean']:>9.2f}")
+    return "\n".join(lines)
+
+
+def sweep(
+    task: str = typer.Option(..., "--task", help="registered task name"),
+    algo: str = typer.Option(..., "--algo", help="updater with a learning rate (reinforce, enac)"),
+    alphas: str = typer.Option(..., "--alphas", help="comma-separated learning rates"),
+    step: str = typer.Option("normalized", "--step", help="step rule: plain or normalized"),
+    seeds: int = typer.Option(3, "--seeds", help="number of seeds"),
+    first_seed: int = typer.Option(100, "--first-seed", help="first seed (default 100: disjoint from compare's 0…)"),
+    updates: int = typer.Option(100, "--updates", "-U", help="updates per run"),
+    rollouts: int = typer.Option(10, "--rollouts", "-K", help="rollouts per update"),
+    noise: str = typer.Option("rollout", "--noise", help=f"noise mode: {', '.join(NOISE_MODES)}"),
+    annealing: str = typer.Option("linear", "--annealing", help=f"σ schedule: {', '.join(ANNEALING)}"),
+    out: Path = typer.Option(..., "--out", help="directory for sweep-<task>-<algo>-<steps>.json"),
+) -> None:
+    """Grid over a baseline's learning rate; prints every point and the best."""
+    from pi2_dist.optim.gradient import STEP_RULES
+    from pi2_dist.experiments.sweep import SweepConfig, run_sweep
+
+    if algo not in ("reinforce", "enac"):
+        fail(f"sweep is for the gradient methods (reinforce, enac), not {algo!r}")
+    steps = _csv(step, "--step")
+    if any(s not in STEP_RULES for s in steps):
+        fail(f"unknown step rule in {step!r}; known: {', '.join(STEP_RULES)}")
+    _check_common(updates, rollouts, noise, annealing)
+    if seeds < 1 or first_seed < 0:
+        fail("need seeds >= 1 and first seed >= 0")
+    task_or_fail(task)
+    cfg = SweepConfig(task=task, algo=algo, alphas=_floats(alphas, "--alphas"), steps=tuple(steps),
+                      seeds=tuple(range(first_seed, first_seed + seeds)), updates=updates, out=out,
+                      rollouts=rollouts, noise=noise, annealing=annealing)
+    doc = run_sweep(cfg, log=typer.echo)
+    b = doc["best"]
+    typer.echo(f"best: step={b['step']} alpha={b['alpha']:g} (stays below 1 cm on {b['reached']}/{b['of']} seeds, "
+               f"median {b['median_rollouts']} rollouts)")
+
+
+def _plot(dirs: list[Path], out: Path, name: Optional[str]) -> None:
+    from pi2_dist.experiments.plots import plot_dirs
+
+    try:
+        files = plot_dirs(dirs, out, name=name)
+    except ImportError as e:
+        fail(f"plotting needs matplotlib (pip install 'pi2-dist[plot]'): {e}")
+    except ValueError as e:
+        fail(str(e))
+    for f in files:
+        typer.echo(f"wrote {f}")
+
+
+def plot(
+    dirs: List[Path] = typer.Argument(..., help="run or compare directories (compare ones share one figure)"),
+    out: Optional[Path] = typer.Option(None, "--out", help="where to write PNGs (default: the first DIR)"),
+    name: Optional[str] = typer.Option(None, "--name", help="file stem of the combined figures"),
+) -> None:
+    """Redraw the figures of run or compare directories."""
+    missing = [d for d in dirs if not d.is_dir()]
+    if missing:
+        fail(f"no such directory: {missing[0]}")
+    _plot(list(dirs), out or dirs[0], name)
+
+
+def table(
+    dirs: List[Path] = typer.Argument(..., help="compare directories, in the order of the rows"),
+    reference: str = typer.Option("pi2", "--reference", help="algorithm the ratios are taken against"),
+) -> None:
+    """Print the markdown results table of compare directories."""
+    import json
+
+    from pi2_dist.experiments.compare import markdown_table
+
+    missing = [d for d in dirs if not (d / "compare.json").is_file()]
+    if missing:
+        fail(f"not a compare directory (no compare.json): {missing[0]}")
+    typer.echo(markdown_table([json.loads((d / "compare.json").read_text()) for d in dirs], reference=reference))
+
+
+def register(app: typer.Typer) -> None:
+    app.command("compare")(compare)
+    app.command("table")(table)
+    app.command("sweep")(sweep)
+    app.command("plot")(plot)

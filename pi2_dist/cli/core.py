@@ -1,0 +1,87 @@
+"""``pi2 tasks`` and ``pi2 run`` (the in-process learner)."""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+from typing import Optional
+
+import typer
+
+from pi2_dist.core import registry
+from pi2_dist.core.noise import NOISE_MODES
+from pi2_dist.optim.optimizer import ANNEALING
+
+from .common import fail, task_or_fail
+
+
+def tasks() -> None:
+    """List the registered tasks."""
+    for e in registry.entries():
+        typer.echo(f"{e.name:<22} {e.description}  [{', '.join(e.tags)}]")
+
+
+def run(
+    task: str = typer.Option(..., "--task", help="registered task name (see `pi2 tasks`)"),
+    updates: int = typer.Option(100, "--updates", "-U", help="number of PI² updates"),
+    rollouts: int = typer.Option(10, "--rollouts", "-K", help="rollouts per update (new + reused)"),
+    reuse: int = typer.Option(5, "--reuse", help="best rollouts reused from the previous update"),
+    seed: int = typer.Option(0, "--seed", help="run seed (noise is a function of seed, update, rollout)"),
+    noise: str = typer.Option("rollout", "--noise", help=f"noise mode: {', '.join(NOISE_MODES)}"),
+    annealing: str = typer.Option("linear", "--annealing", help=f"σ schedule: {', '.join(ANNEALING)}"),
+    threads: int = typer.Option(1, "--threads", help="simulation threads (mujoco.rollout)"),
+    algo: str = typer.Option("pi2", "--algo", help="updater (see `pi2 learner --help`)"),
+    out: Optional[Path] = typer.Option(None, "--out", help="write curve.csv, theta.npy and config.toml here"),
+    every: int = typer.Option(10, "--every", help="print the curve every N updates"),
+) -> None:
+    """Learn a task in this process (no Zenoh) and print the learning curve."""
+    from pi2_dist.optim.factory import algo_names, make_optimizer
+    from pi2_dist.learner.inprocess import run_inprocess
+    from pi2_dist.optim.rundir import write_curve
+
+    if updates < 0 or rollouts < 1 or not 0 <= reuse < rollouts:
+        fail(f"need updates >= 0, rollouts >= 1 and 0 <= reuse < rollouts (got U={updates}, K={rollouts}, reuse={reuse})")
+    if noise not in NOISE_MODES:
+        fail(f"unknown noise mode {noise!r}; known: {', '.join(NOISE_MODES)}")
+    if annealing not in ANNEALING:
+        fail(f"unknown annealing {annealing!r}; known: {', '.join(ANNEALING)}")
+    if algo not in algo_names():
+        fail(f"unknown algorithm {algo!r}; known: {', '.join(algo_names())}")
+    if threads < 1:
+        fail(f"--threads must be >= 1, got {threads}")
+    t = task_or_fail(task)
+    opt = make_optimizer(algo, t, n_updates=updates, n_rollouts=rollouts, n_reuse=reuse, seed=seed,
+                         noise_mode=noise, annealing=annealing)
+    t0 = time.perf_counter()
+    typer.echo(f"{task}: {t.describe()}; {algo}, K={rollouts}, reuse={reuse}, noise={noise}, seed={seed}")
+    typer.echo(f"{'update':>6} {'rollouts':>8} {'cost':>12} {'via_error':>10}")
+
+    def show(row):
+        if row.update % every == 0 or row.update == updates:
+            via = row.metrics.get("via_error")
+            via_s = f"{via * 100:8.2f}cm" if via is not None else ""
+            typer.echo(f"{row.update:>6} {row.rollouts:>8} {row.cost:>12.5g} {via_s:>10}")
+
+    from pi2_dist.learner.distributed import PoisonedUpdate
+
+    try:
+        run_inprocess(t, opt, threads=threads, on_row=show)
+    except PoisonedUpdate as e:
+        fail(str(e))
+    typer.echo(f"done in {time.perf_counter() - t0:.2f} s")
+    if out is not None:
+        import numpy as np
+        import tomli_w
+
+        out.mkdir(parents=True, exist_ok=True)
+        write_curve(out / "curve.csv", opt.curve)
+        np.save(out / "theta.npy", opt.theta)
+        # the same [run] table as `pi2 learner` writes, so `pi2 plot` / `pi2 render` know the task
+        run_table = dict(task=task, updates=updates, rollouts=rollouts, seed=seed, out=str(out), algo=algo,
+                         reuse=reuse, noise=noise, annealing=annealing)
+        (out / "config.toml").write_text(tomli_w.dumps({"run": run_table, "inprocess": {"threads": threads}}))
+
+
+def register(app: typer.Typer) -> None:
+    app.command("tasks")(tasks)
+    app.command("run")(run)

@@ -1,0 +1,80 @@
+"""What the episodic policy-gradient updaters (REINFORCE, eNAC) share.
+
+The policy is PI²'s DMP with Gaussian exploration in parameter space, ``θ_k = θ + ε_k``,
+``ε_k ~ N(0, diag σ_d²)`` drawn from the same seeded normals as PI² (same σ schedule). The score
+of one episode is ``ψ_k = ∇_θ log p(ε_k) = ε̄_k / σ²`` (``ε̄_k``: the draw, or with step noise the
+sum of the N draws). The return is the total cost of the executed parameters (gradient *descent*).
+
+Two step rules, both swept in the learning-rate sweep (docs/results.md §4):
+
+- ``plain``:      ``θ ← θ − α ĝ``  (the textbook rule; α has the units of θ²/cost);
+- ``normalized``: ``θ ← θ − α σ_d ĝ / rms(ĝ)`` (each parameter moves α·σ on average; insensitive
+  to the cost's scale, which spans 5 decades here — the generous choice for the baselines).
+
+Gradient methods learn on-policy: no rollout reuse.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from pi2_dist.optim.optimizer import Batch
+
+from .base import Updater, episode_noise
+
+STEP_RULES = ("plain", "normalized")
+
+
+class GradientUpdater(Updater):
+    """Base of REINFORCE and eNAC: score, costs and the step; subclasses implement :meth:`direction`.
+
+    Args (beyond :class:`~pi2_dist.optim.optimizer.PI2`'s; ``n_reuse`` must be 0):
+        alpha: learning rate α (> 0).
+        step: ``plain`` or ``normalized`` (see the module docstring).
+    """
+
+    def __init__(self, *args, alpha: float = 0.4, step: str = "normalized", **kw) -> None:
+        kw.setdefault("n_reuse", 0)
+        if kw["n_reuse"] != 0:
+            raise ValueError(f"{self.algo} learns on-policy: n_reuse must be 0, got {kw['n_reuse']}")
+        super().__init__(*args, **kw)
+        if self.noise_mode not in ("rollout", "step"):
+            raise ValueError(f"{self.algo} needs noise mode 'rollout' or 'step', not {self.noise_mode!r}")
+        if not (np.isfinite(alpha) and alpha > 0):
+            raise ValueError(f"alpha must be a positive number, got {alpha}")
+        if step not in STEP_RULES:
+            raise ValueError(f"unknown step rule {step!r}; known: {', '.join(STEP_RULES)}")
+        self.alpha = float(alpha)
+        self.step = step
+
+    def direction(self, psi: np.ndarray, J: np.ndarray) -> np.ndarray:
+        """Descent direction estimate ``(P,)`` from scores ``psi (K,P)`` and costs ``J (K,)``."""
+        raise NotImplementedError
+
+    def _learn(self, b: Batch, q_new, phi_new, ok_new) -> int:
+        eps, q, phi = self._gather(b, q_new, phi_new, ok_new)
+        if len(q) < 2:  # one rollout carries no gradient information
+            self.skipped_updates += 1
+            return int(len(q))
+        D, B = self.theta.shape
+        J = self._episode_costs(eps, q, phi)  # (K,)
+        psi = (episode_noise(eps, self.noise_mode) / (b.sigma**2)[None, :, None]).reshape(len(q), D * B)
+        g = self.direction(psi, J).reshape(D, B)
+        if not np.all(np.isfinite(g)):
+            self.skipped_updates += 1
+            return int(len(q))
+        if self.step == "plain":
+            delta = self.alpha * g
+        else:
+            rms = float(np.sqrt(np.mean(g**2)))
+            delta = self.alpha * b.sigma[:, None] * g / rms if rms > 0 else np.zeros_like(g)
+        self.theta = self.theta - delta
+        return int(len(q))
+
+    def _extra_meta(self) -> dict:
+        return {"alpha": self.alpha, "step": self.step}
+
+    def _load_extra_meta(self, meta: dict) -> None:
+        if meta and (meta.get("alpha") != self.alpha or meta.get("step") != self.step):
+            raise ValueError(f"checkpoint is for {self.algo} alpha={meta.get('alpha')} step={meta.get('step')}, "
+                             f"not alpha={self.alpha} step={self.step}")

@@ -1,0 +1,45 @@
+"""PI^BB: PI² reduced to a black-box optimizer (Stulp & Sigaud 2012/2013, "policy improvement
+methods: between black-box optimization and episodic RL").
+
+One cost per rollout instead of a cost-to-go per step, no projection ``M_t``, no time averaging::
+
+    J_k   = φ_k + Σ_t q_{t,k} + Σ_t ½ (θ+ε_{t,k})ᵀ R (θ+ε_{t,k})      (the executed parameters)
+    P_k   = exp(−h (J_k − min J)/(max J − min J)) / Σ_l (…)           (h = 10, as PI²)
+    δθ    = Σ_k P_k ε̄_k        (ε̄_k: the rollout's draw; with step noise the time mean)
+
+Exploration, annealing and rollout reuse are PI²'s (same σ schedule for both). This is a
+(μ_W, λ)-ES with PI²'s weights — the comparison Stulp & Sigaud made.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from pi2_dist.optim.optimizer import Batch
+
+from .base import Updater, episode_weights
+
+
+class PIBB(Updater):
+    """Episode-level PI² (PI^BB). Same arguments as :class:`~pi2_dist.optim.optimizer.PI2`."""
+
+    algo = "pibb"
+
+    def __init__(self, *args, **kw) -> None:
+        super().__init__(*args, **kw)
+        if self.noise_mode not in ("rollout", "step"):
+            raise ValueError(f"pibb needs noise mode 'rollout' or 'step', not {self.noise_mode!r}")
+
+    def _learn(self, b: Batch, q_new, phi_new, ok_new) -> int:
+        eps, q, phi = self._gather(b, q_new, phi_new, ok_new)
+        theta_old = self.theta
+        if len(q) == 0:
+            self.skipped_updates += 1
+            self._keep_best(eps, q, phi, np.zeros(0), theta_old, theta_old)
+            return 0
+        J = self._episode_costs(eps, q, phi)  # (K,)
+        P = episode_weights(J, self.h)  # (K,)
+        new_theta = theta_old + np.einsum("k,kdb->db", P, eps.mean(axis=1))
+        self._keep_best(eps, q, phi, J, theta_old, new_theta)
+        self.theta = new_theta
+        return int(len(q))
