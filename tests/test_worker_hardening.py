@@ -26,7 +26,8 @@ from pi2_dist.core import registry
 from pi2_dist.protocol import codec, keys
 from pi2_dist.transport import session
 from pi2_dist.transport.session import MAX_MESSAGE_SIZE, SessionConfigError, free_port, guarded, make_config
-from pi2_dist.sim import execute, service
+from pi2_dist.sim import execute
+from pi2_dist.worker import service
 from pi2_dist.worker.service import ASSIGN_QUEUE_MAX, Worker, WorkerConfig
 
 KIN = "viapoint-kin-2"
