@@ -16,13 +16,13 @@ import shlex
 import shutil
 import subprocess
 import sys
-import tomllib
 from pathlib import Path
 
 import pytest
 import zenoh
 
 from pi2_dist.core import registry
+from pi2_dist.core.toml import tomllib
 from pi2_dist.transport.secure import RX_MAX_MESSAGE_SIZE, acl_config
 
 DEPLOY = Path(__file__).resolve().parents[1] / "deploy"

@@ -17,12 +17,11 @@ import typer
 
 from pi2_dist.core import registry
 from pi2_dist.core.noise import NOISE_MODES
-from pi2_dist.optim.optimizer import ANNEALING
 from pi2_dist.optim.factory import algo_names
+from pi2_dist.optim.optimizer import ANNEALING
+from pi2_dist.protocol.keys import DEFAULT_ENDPOINT
 
 from .common import fail
-
-DEFAULT_CONNECT = "tcp/127.0.0.1:7447"
 
 
 def _setup_logging(verbose: bool = False, quiet: bool = False) -> None:
@@ -37,7 +36,7 @@ def _split_config(path: Optional[Path]) -> tuple[dict, Optional[Path]]:
     if not path.is_file():
         fail(f"cannot read config file {path}: no such file")
     if path.suffix.lower() == ".toml":
-        import tomllib
+        from pi2_dist.core.toml import tomllib
 
         try:
             with open(path, "rb") as f:
@@ -66,7 +65,7 @@ def _endpoints(eps: list[str], flag: str) -> list[str]:
 
 # --- router -------------------------------------------------------------------------------------
 def router_cmd(
-    listen: list[str] = typer.Option([], "--listen", help=f"endpoint(s) to listen on (default {DEFAULT_CONNECT})"),
+    listen: list[str] = typer.Option([], "--listen", help=f"endpoint(s) to listen on (default {DEFAULT_ENDPOINT})"),
     connect: list[str] = typer.Option([], "--connect", help="other router(s) to connect to"),
     config: Optional[Path] = typer.Option(None, "--config", help="Zenoh JSON5 or TOML ([router] listen/connect)"),
 ) -> None:
@@ -77,7 +76,7 @@ def router_cmd(
     settings, zconf = _split_config(config)
     settings = settings.get("router", settings)
     # flags, else the TOML, else the JSON5's own listen endpoints, else the default
-    listen = list(listen) or list(settings.get("listen", [])) or ([] if zconf is not None else [DEFAULT_CONNECT])
+    listen = list(listen) or list(settings.get("listen", [])) or ([] if zconf is not None else [DEFAULT_ENDPOINT])
     listen = _endpoints(listen, "--listen")
     connect = _endpoints(list(connect) or list(settings.get("connect", [])), "--connect")
     where = ", ".join(listen) or f"the endpoints of {zconf}"
@@ -89,7 +88,7 @@ def router_cmd(
 
 # --- worker -------------------------------------------------------------------------------------
 def worker_cmd(
-    connect: list[str] = typer.Option([], "--connect", help=f"router endpoint(s) (default {DEFAULT_CONNECT})"),
+    connect: list[str] = typer.Option([], "--connect", help=f"router endpoint(s) (default {DEFAULT_ENDPOINT})"),
     worker_id: Optional[str] = typer.Option(None, "--id", help="worker id (default HOST-PID), unique on the network"),
     threads: Optional[int] = typer.Option(None, "--threads", help="simulation threads for mujoco.rollout (default 1)"),
     config: Optional[Path] = typer.Option(None, "--config", help="TOML ([worker] table) or Zenoh JSON5 file"),
@@ -135,7 +134,7 @@ def worker_cmd(
         names = names or tuple(getattr(driver, "tasks", ()))
     elif confirm is not None:
         fail("--confirm needs --robot")
-    cfg = WorkerConfig(connect=_endpoints(list(connect) or list(s.get("connect", [DEFAULT_CONNECT])), "--connect"),
+    cfg = WorkerConfig(connect=_endpoints(list(connect) or list(s.get("connect", [DEFAULT_ENDPOINT])), "--connect"),
                        worker_id=worker_id or s.get("id") or default_worker_id(), threads=th, kind=kind,
                        concurrency=conc, tasks=names, zenoh_config=zconf, runs=tuple(run or s.get("run", [])),
                        delay=delay)
@@ -317,7 +316,7 @@ def _via(curve) -> str:
 
 
 def learner_cmd(
-    connect: list[str] = typer.Option([], "--connect", help=f"router endpoint(s) (default {DEFAULT_CONNECT})"),
+    connect: list[str] = typer.Option([], "--connect", help=f"router endpoint(s) (default {DEFAULT_ENDPOINT})"),
     task: Optional[str] = typer.Option(None, "--task", help="registered task (see `pi2 tasks`)"),
     updates: Optional[int] = typer.Option(None, "--updates", "-U", help="number of updates"),
     rollouts: Optional[int] = typer.Option(None, "--rollouts", "-K", help="rollouts per update (new + reused)"),

@@ -78,7 +78,7 @@ class LearnerConfig:
     rollouts: int
     seed: int
     out: Path
-    connect: list[str] = field(default_factory=lambda: ["tcp/127.0.0.1:7447"])
+    connect: list[str] = field(default_factory=lambda: [keys.DEFAULT_ENDPOINT])
     algo: str = "pi2"
     reuse: int = 5
     noise: str = "rollout"
@@ -1140,7 +1140,7 @@ def write_config(cfg: LearnerConfig) -> None:
 
 
 def read_config(run_dir: Path) -> LearnerConfig:
-    import tomllib
+    from pi2_dist.core.toml import tomllib
 
     with open(Path(run_dir) / "config.toml", "rb") as f:
         return LearnerConfig.from_toml(tomllib.load(f))

@@ -21,6 +21,7 @@ import re
 from dataclasses import dataclass
 
 PREFIX = "pi2/v1"
+DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"  # the router learners and workers connect to unless told otherwise
 NAME_RE = re.compile(r"^[A-Za-z0-9_.\-]{1,64}$")
 KINDS = ("sim", "robot")
 NOISE_SOURCES = ("seed", "params")  # how a worker gets its rollouts' parameters

@@ -23,11 +23,10 @@ from pathlib import Path
 import zenoh
 
 from pi2_dist.protocol.codec import MAX_MESSAGE_BYTES
-from pi2_dist.protocol.keys import printable
+from pi2_dist.protocol.keys import DEFAULT_ENDPOINT, printable
 
 log = logging.getLogger("pi2.session")
 
-DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 MULTICAST = "scouting/multicast/enabled"
 RX_MAX = "transport/link/rx/max_message_size"  # Zenoh's defragmentation limit per message (default 1 GiB)
 MAX_MESSAGE_SIZE = MAX_MESSAGE_BYTES + (64 << 10)  # a codec-sized payload plus its key and Zenoh headers
@@ -41,7 +40,7 @@ def check_endpoint(ep: str) -> str:
     """``proto/host:port`` with a known protocol and a numeric port."""
     proto, sep, addr = ep.partition("/")
     if not sep or proto not in ("tcp", "udp", "tls", "quic", "ws", "unixsock-stream"):
-        raise SessionConfigError(f"bad endpoint {ep!r}: expected e.g. tcp/127.0.0.1:7447")
+        raise SessionConfigError(f"bad endpoint {ep!r}: expected e.g. {DEFAULT_ENDPOINT}")
     if proto != "unixsock-stream":
         host, colon, port = addr.split("#", 1)[0].rpartition(":")
         if not colon or not host or not re.fullmatch(r"[0-9]{1,5}", port) or not 0 <= int(port) <= 65535:
