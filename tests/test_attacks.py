@@ -347,12 +347,14 @@ def _many_ghosts(fleet, run: str, when: str):
 
     def honest_served(seconds: float) -> None:
         # the honest workers get rollouts of this run early on (as backups of the ghosts' tickets once those
-        # missed a deadline): if they have none after a while, the learner has lost them
-        if seconds > 15 and not any(f"run {run} update" in fleet.log(w) for w in ("w0", "w1")):
+        # missed a deadline): if they have none after a while, the learner has lost them. Declared before the
+        # learner, their tokens wait in line with the ghosts' for a seat; the seats turn over at ~1,000 a
+        # second on 2 idle cores (the line of 6,400 in 7 s at worst), half that on a loaded machine
+        if seconds > 30 and not any(f"run {run} update" in fleet.log(w) for w in ("w0", "w1")):
             raise AssertionError(f"after {seconds:.0f} s neither honest worker has run a rollout of {run}:\n"
                                  + "\n".join(fleet.log(run).splitlines()[-20:]))
 
-    hit = _learn(fleet, ep, run, timeout=60, watch=honest_served, **flags)
+    hit = _learn(fleet, ep, run, timeout=90, watch=honest_served, **flags)
     rep = _report(fleet, "ghosts")
     assert rep["tokens"] == MANY, rep
     assert twin.audit == CLEAN and hit.audit == CLEAN, (twin.audit, hit.audit)
@@ -360,8 +362,8 @@ def _many_ghosts(fleet, run: str, when: str):
     assert 1000 <= members <= 1024, members  # the cap held, and the ghosts did take their places
     joins = hit.log.count(" joined ")
     # joins beyond the first JOIN_LOG are counted in a line at most every JOIN_EVERY s (the ghosts churn
-    # through the seats: a slow machine seats tens of thousands within the 60 s the run may take)
-    assert joins <= JOIN_LOG + 60 / JOIN_EVERY + 1, joins
+    # through the seats: a slow machine seats tens of thousands within the 90 s the run may take)
+    assert joins <= JOIN_LOG + 90 / JOIN_EVERY + 1, joins
     assert "worker w0 left" not in hit.log and "worker w1 left" not in hit.log
     missed = len(set(re.findall(r"worker (g\d+) missed its deadline", hit.log)))
     ratio = _say(f"{MANY} silent ghost tokens ({when}, K=24 reuse 0, --deadline {GHOST_DEADLINE})", twin, hit,
