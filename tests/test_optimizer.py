@@ -1,5 +1,7 @@
 """The ask/tell PI² optimizer: guards, reuse, annealing, checkpoints, learning."""
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -159,3 +161,33 @@ def test_prefetched_noise_gives_the_same_bits(algo):
             opt.tell(b.update, r.q, r.phi, r.status, r.metrics)
         runs.append((np.asarray(opt.theta).tobytes(), [row.cost for row in opt.curve]))
     assert runs[0] == runs[1]
+
+
+#: optimizer states at update 2 of every updater (viapoint-kin-2, U=5, K=6, n_reuse=2, seed 3, rollout
+#: noise), ``<algo>/<key>`` → the array ``state()`` gave, written as checkpoints of runs on disk hold them
+STATES = Path(__file__).parent / "data" / "optimizer_states.npz"
+
+
+@pytest.mark.parametrize("algo", ["pi2", "pi2-cma", "pibb", "cma-es", "reinforce", "enac"])
+def test_a_stored_checkpoint_state_resumes_to_the_uninterrupted_run(algo):
+    from pi2_dist.optim.factory import make_optimizer
+
+    task = registry.make("viapoint-kin-2")
+    kw = dict(n_updates=5, n_rollouts=6, n_reuse=2, seed=3, noise_mode="rollout")
+    with np.load(STATES, allow_pickle=False) as z:
+        state = {k.split("/", 1)[1]: z[k] for k in z.files if k.startswith(algo + "/")}
+    assert state, f"no stored state of {algo}"
+    resumed = make_optimizer(algo, task, **kw)
+    resumed.load_state(state)
+    assert resumed.update_index == 2 and len(resumed.curve) == 2
+    whole = make_optimizer(algo, task, **kw)
+    step(task, whole)
+    step(task, whole)
+    now = whole.state()  # what a checkpoint written today holds: the same keys, arrays and JSON
+    assert sorted(now) == sorted(state)
+    for k in state:
+        assert now[k].dtype == state[k].dtype and np.array_equal(now[k], state[k]), k
+    run_inprocess(task, whole)
+    run_inprocess(task, resumed)
+    assert [r.cost for r in resumed.curve] == [r.cost for r in whole.curve]
+    assert np.array_equal(resumed.theta, whole.theta)
