@@ -8,12 +8,13 @@ import pytest
 
 from pi2_dist.core import registry
 from pi2_dist.optim import ALGOS, NO_REUSE
-from pi2_dist.optim.base import episode_costs, episode_weights
+from pi2_dist.optim.episodic import episode_costs, episode_weights
 from pi2_dist.optim.enac import enac_natural_gradient
 from pi2_dist.optim.reinforce import reinforce_gradient
 from pi2_dist.core.noise import EVAL_INDEX
 from pi2_dist.optim.optimizer import Batch, CurveRow, TellError
 from pi2_dist.optim.factory import algo_names, make_optimizer
+from pi2_dist.optim.tuned import tuned_params
 from pi2_dist.learner.inprocess import run_inprocess, step
 from pi2_dist.sim.execute import rollout_params, run_batch
 
@@ -194,8 +195,9 @@ def test_gradient_methods_refuse_reuse_and_basis_noise():
         ALGOS["cma-es"].for_task(task, n_updates=3, n_reuse=2)
     # the registry gives the no-reuse methods n_reuse = 0 whatever the shared setting, and the swept rate
     opt = make_optimizer("enac", task, n_updates=3, n_reuse=5)
-    assert opt.n_reuse == 0 and (opt.alpha, opt.step) == (3e-5, "plain")
-    assert make_optimizer("enac", task, n_updates=3, alpha=0.2).alpha == 0.2
+    tuned = tuned_params("viapoint-kin-2", "enac")
+    assert opt.n_reuse == 0 and {"alpha": opt.alpha, "step": opt.step} == tuned
+    assert make_optimizer("enac", task, n_updates=3, alpha=tuned["alpha"] * 2).alpha == tuned["alpha"] * 2
 
 
 def test_gradient_checkpoint_names_its_learning_rate():
@@ -204,3 +206,48 @@ def test_gradient_checkpoint_names_its_learning_rate():
     _, other = make("reinforce", n_updates=3, alpha=0.3, step="normalized")
     with pytest.raises(ValueError, match="alpha"):
         other.load_state(opt.state())
+
+
+def test_every_updater_implements_the_interface_and_only_pi2_has_table_i():
+    from pi2_dist.optim.base import Optimizer
+    from pi2_dist.optim.bookkeeping import RolloutOptimizer
+    from pi2_dist.optim.pi2 import PI2
+
+    for name, cls in ALGOS.items():
+        assert issubclass(cls, Optimizer) and issubclass(cls, RolloutOptimizer), name
+        assert issubclass(cls, PI2) == (name == "pi2"), name
+    with pytest.raises(TypeError, match="abstract"):  # the bookkeeping has no update rule of its own
+        RolloutOptimizer.for_task(registry.make("viapoint-kin-2"), n_updates=1)
+
+
+#: settings other than the defaults, per updater
+OWN = {"pi2": {"h": 5.0}, "pi2-cma": {"h": 5.0, "covar_lr": 0.5, "min_sigma_ratio": 0.2}, "pibb": {"h": 5.0},
+       "cma-es": {"cma_options": {"CMA_active": False}}, "reinforce": {"alpha": 0.3, "step": "plain"},
+       "enac": {"alpha": 0.2, "step": "normalized"}}
+
+
+@pytest.mark.parametrize("algo", list(ALGOS))
+def test_settings_rebuild_the_same_run(algo):
+    task = registry.make("viapoint-kin-2")
+    opt = make_optimizer(algo, task, n_updates=3, n_rollouts=5, n_reuse=2, noise_mode="step", annealing="exp",
+                         decay=0.9, seed=2, **OWN[algo])
+    settings = opt.settings()
+    assert {k: settings[k] for k in OWN[algo]} == OWN[algo]
+    again = make_optimizer(algo, task, seed=2, **settings)
+    assert again.settings() == settings
+    run_inprocess(task, opt)
+    run_inprocess(task, again)
+    assert [r.cost for r in opt.curve] == [r.cost for r in again.curve]
+    assert np.array_equal(opt.theta, again.theta)
+
+
+def test_settings_say_what_an_updater_forces_and_leave_out_what_it_does_not_use():
+    task = registry.make("viapoint-kin-2")
+    shared = dict(n_updates=3, n_reuse=3, annealing="linear")
+    cma = make_optimizer("cma-es", task, **shared).settings()
+    assert cma["n_reuse"] == 0 and cma["annealing"] == "none" and not {"noise_mode", "h", "decay"} & set(cma)
+    assert make_optimizer("pi2-cma", task, **shared).settings()["annealing"] == "none"
+    enac = make_optimizer("enac", task, **shared).settings()
+    assert enac["n_reuse"] == 0 and enac["annealing"] == "linear" and "h" not in enac and "decay" not in enac
+    assert make_optimizer("pi2", task, **shared, decay=0.9, h=4).settings()["n_reuse"] == 3
+

@@ -6,44 +6,54 @@ back with ``es.tell``. The batch's θ (the noiseless evaluation) is the distribu
 
 Determinism without the global RNG: ``cma`` draws its normals through the ``randn`` option, which we
 point at a generator seeded by ``(seed, update)`` before each ``ask``. Checkpoints (no pickle) store
-the costs told so far; :meth:`CMAES.load_state` rebuilds the strategy by replaying ask/tell and
-checks that the replayed mean equals the saved θ bit for bit.
+the fitness of every update given to ``es.tell`` so far; :meth:`CMAES.load_state` rebuilds the
+strategy by replaying ask/tell and checks that the replayed mean equals the saved θ bit for bit.
+
+CMA-ES shares the ask/tell bookkeeping of every updater
+(:class:`~pi2_dist.optim.bookkeeping.RolloutOptimizer`) and nothing of PI²'s update rule.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
 
-from pi2_dist.optim.optimizer import Batch
-
-from .base import Updater
+from .base import Batch
+from .bookkeeping import RolloutOptimizer
 
 #: stream index of cma's normals (rollout indices are small; this cannot collide with them)
 CMA_STREAM = 1 << 30
+#: checkpoint key of the fitness given to ``es.tell`` per update, as checkpoints on disk spell it
+FITNESS_KEY = "told"
 
 
-class CMAES(Updater):
+class CMAES(RolloutOptimizer):
     """CMA-ES via ``cma.CMAEvolutionStrategy`` (popsize K, σ₀ per DOF as coordinate scales).
 
-    Args: those of :class:`~pi2_dist.optim.optimizer.PI2` (``n_reuse`` must be 0; ``annealing`` and
-    ``h`` are unused: CMA-ES adapts its own step size), plus ``cma_options`` passed to ``cma``.
+    Args: those of :class:`~pi2_dist.optim.bookkeeping.RolloutOptimizer` (``n_reuse`` must be 0;
+    ``annealing`` is forced to ``none``: CMA-ES adapts its own step size; ``noise_mode`` is unused:
+    the samples travel in the batch), plus ``cma_options`` passed to ``cma``.
     """
 
     algo = "cma-es"
+    reuses_rollouts = False
+    no_reuse_reason = "keeps its own population"
 
     def __init__(self, *args, cma_options: dict | None = None, **kw) -> None:
-        kw.setdefault("n_reuse", 0)
-        if kw["n_reuse"] != 0:
-            raise ValueError(f"cma-es keeps its own population: n_reuse must be 0, got {kw['n_reuse']}")
         kw["annealing"] = "none"
         super().__init__(*args, **kw)
         self.cma_options = dict(cma_options or {})
         self._theta0 = self.theta.copy()
-        self._told = np.zeros((0, self.K))  # (updates, K) costs told; NaN rows = skipped updates
-        self._X: np.ndarray | None = None
+        self._fitness = np.zeros((0, self.K))  # (updates, K) given to es.tell; NaN rows = skipped updates
+        self._samples: np.ndarray | None = None  # (K,P) the open batch's es.ask()
         self._es = self._new_es()
+
+    def settings(self) -> dict:
+        out = super().settings()
+        del out["noise_mode"]
+        return {**out, "cma_options": dict(self.cma_options)}
 
     # --- cma plumbing -----------------------------------------------------------------------------
     def _new_es(self):
@@ -71,14 +81,15 @@ class CMAES(Updater):
     def _sync_theta(self) -> None:
         self.theta = np.asarray(self._es.mean, dtype=float).reshape(self.theta.shape).copy()
 
-    # --- ask/tell hooks ---------------------------------------------------------------------------
-    def _decorate(self, batch: Batch) -> Batch:
+    # --- ask/tell ---------------------------------------------------------------------------------
+    def _adapt_batch(self, batch: Batch) -> Batch:
         if batch.final:
             return batch
-        self._X = self._sample(batch.update)
+        self._samples = self._sample(batch.update)
         D, B = self.theta.shape
         stds = np.asarray(self._es.stds, dtype=float).reshape(D, B)
-        return self._replace(batch, sigma=np.sqrt(np.mean(stds**2, axis=1)), explicit=self._X.reshape(-1, D, B))
+        return dataclasses.replace(batch, sigma=np.sqrt(np.mean(stds**2, axis=1)),
+                                   explicit=self._samples.reshape(-1, D, B))
 
     def prefetch(self) -> None:
         """Nothing to regenerate: CMA-ES's samples travel in the job (``explicit``), not as seeds."""
@@ -90,36 +101,36 @@ class CMAES(Updater):
         ok = ok_new & np.isfinite(J)
         if not ok.any():
             self.skipped_updates += 1
-            self._told = np.vstack([self._told, np.full((1, self.K), np.nan)])
+            self._fitness = np.vstack([self._fitness, np.full((1, self.K), np.nan)])
             return 0
         worst = float(J[ok].max())
         J = np.where(ok, J, worst + abs(worst) + 1.0)  # failed rollouts rank last
         self._es.tell(list(X), J.tolist())
-        self._told = np.vstack([self._told, J[None]])
+        self._fitness = np.vstack([self._fitness, J[None]])
         self._sync_theta()
         return int(ok.sum())
 
-    # --- checkpoints: replay ask/tell from the told costs ---------------------------------------------
+    # --- checkpoints: replay ask/tell from the fitness told -------------------------------------------
     def state(self) -> dict[str, np.ndarray]:
-        st = super().state()
-        st["told"] = self._told.copy()
-        return st
+        state = super().state()
+        state[FITNESS_KEY] = self._fitness.copy()
+        return state
 
     def load_state(self, state) -> None:
-        if "told" not in state:
-            raise ValueError("checkpoint for cma-es lacks 'told'")
-        told = np.asarray(state["told"], float)
-        if told.ndim != 2 or told.shape[1] != self.K:
-            raise ValueError(f"checkpoint 'told' must be (updates, {self.K}), got {told.shape}")
+        if FITNESS_KEY not in state:
+            raise ValueError(f"checkpoint for cma-es lacks {FITNESS_KEY!r}")
+        fitness = np.asarray(state[FITNESS_KEY], float)
+        if fitness.ndim != 2 or fitness.shape[1] != self.K:
+            raise ValueError(f"checkpoint {FITNESS_KEY!r} must be (updates, {self.K}), got {fitness.shape}")
         super().load_state(state)
         saved_theta = self.theta
         self.theta = self._theta0.copy()
         self._es = self._new_es()
-        for u, row in enumerate(told):
+        for u, row in enumerate(fitness):
             X = self._sample(u)
             if np.all(np.isfinite(row)):
                 self._es.tell(list(X), row.tolist())
-        self._told = told.copy()
+        self._fitness = fitness.copy()
         self._sync_theta()
         if not np.array_equal(self.theta, saved_theta):
             raise ValueError("cma-es checkpoint does not replay to its saved θ (different cma version or options?)")

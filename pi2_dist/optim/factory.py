@@ -1,54 +1,49 @@
-"""Optimizers by name, for the learners (in-process and distributed).
+"""Updaters by name, for the learners (in-process and distributed), the commands and the experiments.
 
-An optimizer is any object with ``ask() -> Batch``, ``tell(update, q, phi, status, metrics)``,
-``done``, ``curve``, ``state()`` and ``load_state(state)``; the learners know nothing else about it.
+:func:`make_optimizer` is the one place where an updater's settings are completed: the updaters that
+do not reuse rollouts get ``n_reuse = 0`` whatever the shared setting, and the tuned settings of
+``tuned.toml`` (:mod:`pi2_dist.optim.tuned`) are the defaults of the keyword arguments not given.
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable
-
 from pi2_dist.core.task import Task
 
+from .bookkeeping import RolloutOptimizer
+from .cmaes import CMAES
+from .enac import ENAC
+from .pi2 import PI2
+from .pi2_cma import PI2CMA
+from .pibb import PIBB
+from .reinforce import Reinforce
+from .tuned import tuned_params
 
-def _pi2(task: Task, **kw):
-    from pi2_dist.optim.optimizer import PI2
+ALGOS: dict[str, type[RolloutOptimizer]] = {
+    "pi2": PI2,
+    "pi2-cma": PI2CMA,
+    "pibb": PIBB,
+    "cma-es": CMAES,
+    "reinforce": Reinforce,
+    "enac": ENAC,
+}
 
-    return PI2.for_task(task, **kw)
-
-
-ALGOS: dict[str, Callable[..., object]] = {"pi2": _pi2}
-
-
-def _updater(name: str) -> Callable[..., object]:
-    """Factory of an updater from :mod:`pi2_dist.optim`. The on-policy / population methods
-    (cma-es, reinforce, enac) run without rollout reuse: ``n_reuse`` is forced to 0 for them. The
-    swept learning rates of :mod:`pi2_dist.optim.tuned` are the defaults (``kw`` overrides them)."""
-
-    def make(task: Task, **kw):
-        from pi2_dist import optim as algos
-        from pi2_dist.optim.tuned import tuned_params
-
-        if name in algos.NO_REUSE:
-            kw["n_reuse"] = 0
-        for k, v in tuned_params(task.name, name).items():
-            kw.setdefault(k, v)
-        return algos.ALGOS[name].for_task(task, **kw)
-
-    return make
-
-
-for _name in ("pi2-cma", "pibb", "cma-es", "reinforce", "enac"):
-    ALGOS[_name] = _updater(_name)
+#: updaters that learn on-policy or keep their own population: no rollout reuse
+NO_REUSE = tuple(name for name, cls in ALGOS.items() if not cls.reuses_rollouts)
 
 
 def algo_names() -> list[str]:
     return sorted(ALGOS)
 
 
-def make_optimizer(algo: str, task: Task, **kw):
+def make_optimizer(algo: str, task: Task, **kw) -> RolloutOptimizer:
     """Build optimizer ``algo`` for ``task``; ``kw`` are its settings (n_updates, n_rollouts, n_reuse,
-    seed, noise_mode, annealing, ...)."""
+    seed, noise_mode, annealing, and the updater's own: h, alpha, step, ...). What it runs with is
+    ``make_optimizer(...).settings()``."""
     if algo not in ALGOS:
         raise ValueError(f"unknown algorithm {algo!r}; known: {', '.join(algo_names())}")
-    return ALGOS[algo](task, **kw)
+    cls = ALGOS[algo]
+    if not cls.reuses_rollouts:
+        kw["n_reuse"] = 0
+    for k, v in tuned_params(task.name, algo).items():
+        kw.setdefault(k, v)
+    return cls.for_task(task, **kw)

@@ -18,25 +18,25 @@ from __future__ import annotations
 
 import numpy as np
 
-from pi2_dist.optim.optimizer import Batch
-
-from .base import Updater, episode_noise
+from .base import Batch
+from .bookkeeping import RolloutOptimizer
+from .episodic import episode_costs, episode_noise
 
 STEP_RULES = ("plain", "normalized")
 
 
-class GradientUpdater(Updater):
+class GradientUpdater(RolloutOptimizer):
     """Base of REINFORCE and eNAC: score, costs and the step; subclasses implement :meth:`direction`.
 
-    Args (beyond :class:`~pi2_dist.optim.optimizer.PI2`'s; ``n_reuse`` must be 0):
+    Args (beyond :class:`~pi2_dist.optim.bookkeeping.RolloutOptimizer`'s; ``n_reuse`` must be 0):
         alpha: learning rate α (> 0).
         step: ``plain`` or ``normalized`` (see the module docstring).
     """
 
+    reuses_rollouts = False
+    no_reuse_reason = "learns on-policy"
+
     def __init__(self, *args, alpha: float = 0.4, step: str = "normalized", **kw) -> None:
-        kw.setdefault("n_reuse", 0)
-        if kw["n_reuse"] != 0:
-            raise ValueError(f"{self.algo} learns on-policy: n_reuse must be 0, got {kw['n_reuse']}")
         super().__init__(*args, **kw)
         if self.noise_mode not in ("rollout", "step"):
             raise ValueError(f"{self.algo} needs noise mode 'rollout' or 'step', not {self.noise_mode!r}")
@@ -47,17 +47,20 @@ class GradientUpdater(Updater):
         self.alpha = float(alpha)
         self.step = step
 
+    def settings(self) -> dict:
+        return {**super().settings(), "alpha": self.alpha, "step": self.step}
+
     def direction(self, psi: np.ndarray, J: np.ndarray) -> np.ndarray:
         """Descent direction estimate ``(P,)`` from scores ``psi (K,P)`` and costs ``J (K,)``."""
         raise NotImplementedError
 
     def _learn(self, b: Batch, q_new, phi_new, ok_new) -> int:
-        eps, q, phi = self._gather(b, q_new, phi_new, ok_new)
+        eps, q, phi, _ = self._usable_rollouts(b, q_new, phi_new, ok_new)
         if len(q) < 2:  # one rollout carries no gradient information
             self.skipped_updates += 1
             return int(len(q))
         D, B = self.theta.shape
-        J = self._episode_costs(eps, q, phi)  # (K,)
+        J = episode_costs(self.theta, eps, q, phi, self.R)  # (K,)
         psi = (episode_noise(eps, self.noise_mode) / (b.sigma**2)[None, :, None]).reshape(len(q), D * B)
         g = self.direction(psi, J).reshape(D, B)
         if not np.all(np.isfinite(g)):
@@ -71,10 +74,6 @@ class GradientUpdater(Updater):
         self.theta = self.theta - delta
         return int(len(q))
 
-    def _extra_meta(self) -> dict:
+    def _resume_settings(self) -> dict:
+        """The learning rate and step rule: a run continues with those it started with."""
         return {"alpha": self.alpha, "step": self.step}
-
-    def _load_extra_meta(self, meta: dict) -> None:
-        if meta and (meta.get("alpha") != self.alpha or meta.get("step") != self.step):
-            raise ValueError(f"checkpoint is for {self.algo} alpha={meta.get('alpha')} step={meta.get('step')}, "
-                             f"not alpha={self.alpha} step={self.step}")

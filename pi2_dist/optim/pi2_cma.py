@@ -16,18 +16,22 @@ replaced by the adaptation (no annealing). Sampling stays seeded: a batch carrie
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 
 from pi2_dist.core import pi2
-from pi2_dist.optim.optimizer import Batch
 
-from .base import Updater
+from .base import Batch
+from .bookkeeping import RolloutOptimizer
 
 
-class PI2CMA(Updater):
+class PI2CMA(RolloutOptimizer):
     """PI² with per-DOF covariance adaptation.
 
-    Args (beyond :class:`~pi2_dist.optim.optimizer.PI2`'s; ``annealing`` is forced to ``none``):
+    Args (beyond :class:`~pi2_dist.optim.bookkeeping.RolloutOptimizer`'s; ``annealing`` is forced to
+    ``none``):
+        h: as PI²'s (:class:`pi2_dist.optim.pi2.PI2`).
         covar_lr: λ_Σ, weight of the new covariance estimate (1 = replace, as in the paper).
         min_sigma_ratio: eigenvalue floor as a fraction of σ₀ (per DOF).
     """
@@ -35,9 +39,10 @@ class PI2CMA(Updater):
     algo = "pi2-cma"
     _state_arrays = ("covar",)
 
-    def __init__(self, *args, covar_lr: float = 1.0, min_sigma_ratio: float = 0.1, **kw) -> None:
+    def __init__(self, *args, h: float = 10.0, covar_lr: float = 1.0, min_sigma_ratio: float = 0.1, **kw) -> None:
         kw["annealing"] = "none"
         super().__init__(*args, **kw)
+        self.h = float(h)
         if self.noise_mode not in ("rollout", "step"):
             raise ValueError(f"pi2-cma needs noise mode 'rollout' or 'step', not {self.noise_mode!r}")
         if not 0.0 < covar_lr <= 1.0:
@@ -50,6 +55,9 @@ class PI2CMA(Updater):
         #: (D,B,B) exploration covariance per DOF
         self.covar = (self.sigma0**2)[:, None, None] * np.eye(B)[None]
 
+    def settings(self) -> dict:
+        return {**super().settings(), "h": self.h, "covar_lr": self.covar_lr, "min_sigma_ratio": self.min_sigma_ratio}
+
     def exploration(self) -> tuple[np.ndarray, np.ndarray]:
         """``σ (D,)`` and lower-triangular ``L (D,B,B)`` with ``σ_d² L_d L_dᵀ = Σ_d``."""
         B = self.theta.shape[1]
@@ -58,18 +66,18 @@ class PI2CMA(Updater):
         L = np.linalg.cholesky(self.covar / (safe**2)[:, None, None] + 1e-12 * np.eye(B)[None])
         return sigma, L
 
-    def _decorate(self, batch: Batch) -> Batch:
+    def _adapt_batch(self, batch: Batch) -> Batch:
         if batch.final:
             return batch
         sigma, L = self.exploration()
-        return self._replace(batch, sigma=sigma, cov_factor=L)
+        return dataclasses.replace(batch, sigma=sigma, cov_factor=L)
 
     def _learn(self, b: Batch, q_new, phi_new, ok_new) -> int:
-        eps, q, phi = self._gather(b, q_new, phi_new, ok_new)
+        eps, q, phi, _ = self._usable_rollouts(b, q_new, phi_new, ok_new)
         theta_old = self.theta
         if len(q) == 0:
             self.skipped_updates += 1
-            self._keep_best(eps, q, phi, np.zeros(0), theta_old, theta_old)
+            self._keep_best(eps, q, phi, None, theta_old, theta_old)
             return 0
         N = self.n_steps
         Meps = pi2.project_noise(eps, self.g, self.R)  # 2.1

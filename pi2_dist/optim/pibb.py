@@ -15,29 +15,36 @@ from __future__ import annotations
 
 import numpy as np
 
-from pi2_dist.optim.optimizer import Batch
+from .base import Batch
+from .bookkeeping import RolloutOptimizer
+from .episodic import episode_costs, episode_weights
 
-from .base import Updater, episode_weights
 
+class PIBB(RolloutOptimizer):
+    """Episode-level PI² (PI^BB).
 
-class PIBB(Updater):
-    """Episode-level PI² (PI^BB). Same arguments as :class:`~pi2_dist.optim.optimizer.PI2`."""
+    Args: those of :class:`~pi2_dist.optim.bookkeeping.RolloutOptimizer`, plus ``h`` (as PI²'s).
+    """
 
     algo = "pibb"
 
-    def __init__(self, *args, **kw) -> None:
+    def __init__(self, *args, h: float = 10.0, **kw) -> None:
         super().__init__(*args, **kw)
         if self.noise_mode not in ("rollout", "step"):
             raise ValueError(f"pibb needs noise mode 'rollout' or 'step', not {self.noise_mode!r}")
+        self.h = float(h)
+
+    def settings(self) -> dict:
+        return {**super().settings(), "h": self.h}
 
     def _learn(self, b: Batch, q_new, phi_new, ok_new) -> int:
-        eps, q, phi = self._gather(b, q_new, phi_new, ok_new)
+        eps, q, phi, _ = self._usable_rollouts(b, q_new, phi_new, ok_new)
         theta_old = self.theta
         if len(q) == 0:
             self.skipped_updates += 1
-            self._keep_best(eps, q, phi, np.zeros(0), theta_old, theta_old)
+            self._keep_best(eps, q, phi, None, theta_old, theta_old)
             return 0
-        J = self._episode_costs(eps, q, phi)  # (K,)
+        J = episode_costs(theta_old, eps, q, phi, self.R)  # (K,)
         P = episode_weights(J, self.h)  # (K,)
         new_theta = theta_old + np.einsum("k,kdb->db", P, eps.mean(axis=1))
         self._keep_best(eps, q, phi, J, theta_old, new_theta)
