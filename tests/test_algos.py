@@ -251,3 +251,29 @@ def test_settings_say_what_an_updater_forces_and_leave_out_what_it_does_not_use(
     assert enac["n_reuse"] == 0 and enac["annealing"] == "linear" and "h" not in enac and "decay" not in enac
     assert make_optimizer("pi2", task, **shared, decay=0.9, h=4).settings()["n_reuse"] == 3
 
+
+def test_tuned_settings_fall_back_to_the_kinematic_twin_then_the_defaults(monkeypatch):
+    from pi2_dist.optim import tuned
+
+    fake = {"tasks": {"viapoint-kin-3": {"enac": {"alpha": 1.0}}, "viapoint-3": {"reinforce": {"alpha": 3.0}}},
+            "defaults": {"enac": {"alpha": 2.0}}}
+    monkeypatch.setattr(tuned, "table", lambda: fake)
+    assert tuned.tuned_params("viapoint-3", "enac") == {"alpha": 1.0}
+    assert tuned.tuned_params("viapoint-3", "reinforce") == {"alpha": 3.0}
+    assert tuned.tuned_params("viapoint-4", "enac") == {"alpha": 2.0}
+    assert tuned.tuned_params("viapoint-4", "pi2") == {}
+    tuned.tuned_params("viapoint-3", "enac")["alpha"] = 9.0
+    assert fake["tasks"]["viapoint-kin-3"]["enac"] == {"alpha": 1.0}  # callers get a copy
+
+
+def test_every_tuned_entry_is_what_the_factory_builds():
+    from pi2_dist.optim.tuned import table
+
+    entries = table()
+    assert entries["tasks"] and set(entries["defaults"]) <= set(ALGOS)
+    for name, algos in entries["tasks"].items():
+        assert name in registry.names(), name
+        task = registry.make(name)
+        for algo, kw in algos.items():
+            settings = make_optimizer(algo, task, n_updates=1).settings()
+            assert {k: settings[k] for k in kw} == kw, (name, algo)

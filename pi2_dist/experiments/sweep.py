@@ -5,7 +5,7 @@ threshold *and stay* below it to the end, fewer rollouts until they stay (median
 mean log final cost (a setting whose big steps pass the via-point by luck and then oscillate does
 not win). The
 winner is the method's best setting (written to ``sweep.json``; copy it into
-:mod:`pi2_dist.optim.tuned`).
+``pi2_dist/optim/tuned.toml``, read by :mod:`pi2_dist.optim.tuned`).
 """
 
 from __future__ import annotations

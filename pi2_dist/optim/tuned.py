@@ -1,41 +1,38 @@
-"""Learning rates of the policy-gradient baselines, chosen by the sweep of docs/results.md §4
-(``pi2 sweep``; seeds 100–102, disjoint from the 10 table seeds 0–9). Each method gets its best
-setting on each arm (never tuned down). The MuJoCo arms ``viapoint-d`` have smaller sweeps of their
-own (viapoint-2: 3 seeds, both rules; viapoint-10: 2 seeds, normalized; viapoint-50: 1 seed,
-normalized — CPU). A task without an entry falls back to its kinematic twin, then to DEFAULTS.
+"""The tuned settings of the updaters, read from ``tuned.toml`` beside this module (package data).
+
+A task without an entry for an updater falls back to its kinematic twin (``viapoint-d`` →
+``viapoint-kin-d``), then to the file's ``[defaults]``. :func:`pi2_dist.optim.factory.make_optimizer`
+applies them; the file says where the values come from.
 """
 
 from __future__ import annotations
 
-#: task → algo → optimizer keyword arguments (sweep of 2026-12-13: 7–9 rates per step rule, 3 seeds,
-#: 100 updates, K = 10; the grid is in docs/results.md §4)
-TUNED: dict[str, dict[str, dict]] = {
-    "viapoint-kin-2": {"reinforce": {"alpha": 0.01, "step": "plain"},
-                       "enac": {"alpha": 3e-5, "step": "plain"}},
-    "viapoint-kin-10": {"reinforce": {"alpha": 0.4, "step": "normalized"},
-                        "enac": {"alpha": 0.4, "step": "normalized"}},
-    "viapoint-kin-50": {"reinforce": {"alpha": 1e-3, "step": "plain"},
-                        "enac": {"alpha": 1e-3, "step": "plain"}},
-    # MuJoCo arms: their own (smaller) sweeps — the kinematic plain rates do not transfer (eNAC at
-    # α = 3e-5 reached 1 cm on 3/10 seeds of viapoint-2 and diverged on some)
-    "viapoint-2": {"reinforce": {"alpha": 0.15, "step": "normalized"},
-                   "enac": {"alpha": 3e-6, "step": "plain"}},
-    "viapoint-10": {"reinforce": {"alpha": 0.25, "step": "normalized"},
-                    "enac": {"alpha": 0.25, "step": "normalized"}},
-    "viapoint-50": {"reinforce": {"alpha": 0.7, "step": "normalized"},
-                    "enac": {"alpha": 0.4, "step": "normalized"}},
-}
+import functools
+from importlib import resources
 
-#: used when a task has no sweep entry
-DEFAULTS: dict[str, dict] = {
-    "reinforce": {"alpha": 0.4, "step": "normalized"},
-    "enac": {"alpha": 0.4, "step": "normalized"},
-}
+try:
+    import tomllib
+except ModuleNotFoundError:  # Python 3.10
+    import tomli as tomllib
+
+FILE = "tuned.toml"
+
+
+@functools.cache
+def table() -> dict[str, dict]:
+    """``{"tasks": task → algo → settings, "defaults": algo → settings}`` as the file holds them."""
+    text = resources.files(__package__).joinpath(FILE).read_text(encoding="utf-8")
+    data = tomllib.loads(text)
+    unknown = set(data) - {"tasks", "defaults"}
+    if unknown:
+        raise ValueError(f"{FILE}: unknown top-level tables {', '.join(sorted(unknown))} (known: tasks, defaults)")
+    return {"tasks": data.get("tasks", {}), "defaults": data.get("defaults", {})}
 
 
 def tuned_params(task: str, algo: str) -> dict:
-    """Tuned settings of ``algo`` on ``task`` (falls back to the kinematic twin, then DEFAULTS)."""
+    """Tuned settings of ``algo`` on ``task`` (falls back to the kinematic twin, then the defaults)."""
+    tasks = table()["tasks"]
     for name in (task, task.replace("viapoint-", "viapoint-kin-", 1)):
-        if algo in TUNED.get(name, {}):
-            return dict(TUNED[name][algo])
-    return dict(DEFAULTS.get(algo, {}))
+        if algo in tasks.get(name, {}):
+            return dict(tasks[name][algo])
+    return dict(table()["defaults"].get(algo, {}))
