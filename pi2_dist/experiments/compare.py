@@ -5,7 +5,7 @@ Layout of a compare directory::
     DIR/compare.json                    config + per-algorithm summary (see :func:`summarize`)
     DIR/<algo>/seed<k>/curve.csv        learning curve (pi2_dist.optim.rundir format)
     DIR/<algo>/seed<k>/theta.npy        final θ (D,B)
-    DIR/<algo>/seed<k>/run.json         task, algo, seed, settings, wall time
+    DIR/<algo>/seed<k>/run.json         task, algo, seed, settings (those the optimizer ran with), wall time
 
 The rollouts are run by an *executor* ``(task, optimizer, run_dir) -> curve``:
 :func:`inprocess_executor` runs them in this process, :class:`ServiceExecutor` through the
@@ -26,11 +26,10 @@ from pathlib import Path
 import numpy as np
 
 from pi2_dist.core import registry
-from pi2_dist.optim.optimizer import CurveRow
 from pi2_dist.core.task import Task
+from pi2_dist.optim.base import CurveRow
 from pi2_dist.optim.factory import make_optimizer
 from pi2_dist.optim.rundir import write_curve
-from pi2_dist.optim.tuned import tuned_params
 
 #: threshold of "reached the via-point": end-effector error at 300 ms below 1 cm
 THRESHOLD_METRIC = "via_error"
@@ -115,17 +114,21 @@ class ServiceExecutor:
 
 
 def algo_settings(cfg: CompareConfig, algo: str) -> dict:
-    """Optimizer keyword arguments of ``algo`` in this comparison (shared ones + tuned + overrides)."""
+    """Optimizer keyword arguments ``algo`` is built with in this comparison: the shared ones and the
+    overrides of ``cfg.params``. :func:`~pi2_dist.optim.factory.make_optimizer` completes them (tuned
+    settings, ``n_reuse = 0`` for the updaters that do not reuse rollouts); what a run used is its
+    optimizer's ``settings()``, which compare.json and run.json record."""
     kw = dict(n_updates=cfg.updates, n_rollouts=cfg.rollouts, n_reuse=cfg.reuse, noise_mode=cfg.noise,
               annealing=cfg.annealing)
-    kw.update(tuned_params(cfg.task, algo))
     kw.update(cfg.params.get(algo, {}))
     return kw
 
 
 def run_one(task: Task, algo: str, seed: int, kw: dict, out: Path | None, executor: Executor) -> dict:
-    """One run: build, execute, write the seed directory; returns its per-seed summary."""
+    """One run: build, execute, write the seed directory; returns its per-seed summary (and, under
+    ``_curve`` and ``_settings``, its curve and the settings its optimizer ran with)."""
     opt = make_optimizer(algo, task, seed=seed, **kw)
+    settings = _jsonable(opt.settings())
     if out is not None:
         out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
@@ -138,9 +141,10 @@ def run_one(task: Task, algo: str, seed: int, kw: dict, out: Path | None, execut
             write_curve(out / "curve.csv", curve)
         if not (out / "theta.npy").is_file():
             np.save(out / "theta.npy", opt.theta)
-        meta = {"task": task.name, "algo": algo, "seed": seed, "settings": _jsonable(kw), **res}
+        meta = {"task": task.name, "algo": algo, "seed": seed, "settings": settings, **res}
         (out / "run.json").write_text(json.dumps(meta, indent=1))
     res["_curve"] = curve
+    res["_settings"] = settings
     return res
 
 
@@ -165,7 +169,7 @@ def run_compare(cfg: CompareConfig, *, executor: Executor | None = None,
                 reach = "not reached" if r["rollouts_to_threshold"] is None else f"{r['rollouts_to_threshold']} rollouts"
                 log(f"{cfg.task} {algo:<9} seed {seed}: cost {r['final_cost']:.4g}, via {100 * r['final_via_error']:.2f} cm, "
                     f"1 cm after {reach}, {r['wall_s']:.1f} s")
-        results[algo] = summarize(runs, kw)
+        results[algo] = summarize(runs, runs[0]["_settings"])  # the same for every seed
     doc = {"task": cfg.task, "config": _jsonable(asdict(cfg)), "threshold": {"metric": THRESHOLD_METRIC,
            "value": cfg.threshold}, "algos": results}
     (cfg.out / "compare.json").write_text(json.dumps(doc, indent=1))
@@ -204,8 +208,11 @@ def seed_summary(curve: list[CurveRow], metric: str, threshold: float) -> dict:
 
 
 def summarize(runs: list[dict], settings: dict) -> dict:
-    """Per-algorithm summary: mean/std curves over seeds, rollouts to the threshold, final values."""
+    """Per-algorithm summary: mean/std curves over seeds, rollouts to the threshold, final values, and
+    ``settings`` (what the optimizers ran with)."""
     curves = [r.pop("_curve") for r in runs]
+    for r in runs:
+        r.pop("_settings", None)
     n = min(len(c) for c in curves)
     cost = np.array([[row.cost for row in c[:n]] for c in curves])
     via = np.array([[row.metrics.get(THRESHOLD_METRIC, math.nan) for row in c[:n]] for c in curves])
