@@ -42,7 +42,7 @@ import numpy as np
 
 from pi2_dist.core.dmp import DMP, Trajectory
 from pi2_dist.core.registry import register
-from pi2_dist.core.task import Layout, Signals, Task
+from pi2_dist.core.task import Layout, RenderSpec, Signals, Task
 
 from . import phantom_model as pm
 
@@ -242,12 +242,11 @@ class PhantomGains(Task):
         return {"home": Q_START.copy(), "q": traj.y[k, :, :3], "qd": traj.yd[k, :, :3], "qdd": traj.ydd[k, :, :3],
                 "gains": {"kp": kp, "kd": kd}}
 
-    def render_spec(self, theta: np.ndarray):
-        """``(model, state0, ctrl (S,nu), camera)`` of the noiseless rollout of ``theta (D,B)``
-        under the largest friction."""
+    def render_spec(self, theta: np.ndarray) -> RenderSpec:
+        """The noiseless rollout of ``theta (D,B)`` under the largest friction, seen from the side."""
         sim = self.simulators()[-1]
         traj = self._dmp.run(np.asarray(theta, float)[None])
-        return sim.model, sim.initial_state(qpos=self.initial_qpos()), self.controls(traj)[0], "side"
+        return RenderSpec(sim.model, sim.initial_state(qpos=self.initial_qpos()), self.controls(traj)[0], "side")
 
     # --- cost -------------------------------------------------------------------------------
     def cost(self, signals: Signals) -> tuple[np.ndarray, np.ndarray]:
@@ -258,9 +257,50 @@ class PhantomGains(Task):
 
     # --- figures ------------------------------------------------------------------------------
     def plot_run(self, run_dir: Path, out_dir: Path) -> list[Path]:
-        from .robot_plots import plot_phantom_run
+        """The learning curve with the gain ratio, and the gain schedules of θ₀ and the learned θ."""
+        from .robot_plots import plot_curve
 
-        return plot_phantom_run(self, Path(run_dir), Path(out_dir))
+        run_dir, out_dir = Path(run_dir), Path(out_dir)
+        written = [plot_curve(self, run_dir, out_dir / "phantom-curve.png", metric="gain_ratio",
+                              label="gain ratio near/away via-point", log_cost=True)]
+        if (run_dir / "theta.npy").is_file():
+            written.append(self.plot_schedules(self.initial_theta(), np.load(run_dir / "theta.npy"),
+                                               out_dir / "phantom-gains.png"))
+        return written
+
+    def plot_schedules(self, theta0, theta1, out: Path, extra: list | None = None) -> Path:
+        """Fig. 4: per joint, the trajectory (top) and the gain schedule K_p (bottom), initial dashed,
+        learned solid; the via-point time and window shaded. ``extra``: more learned θ (thin lines)."""
+        from .robot_plots import noiseless_signals, pyplot
+
+        plt = pyplot()
+        fig, axes = plt.subplots(2, 3, figsize=(10, 5), sharex=True)
+        t = (np.arange(self.layout.n_steps) + 1) * self.layout.dt
+        for k, theta in enumerate([theta0, theta1] + list(extra or [])):
+            traj, sig = noiseless_signals(self, theta)
+            style = "--" if k == 0 else "-"
+            lw = 1.5 if k <= 1 else 0.6
+            alpha = 1.0 if k <= 1 else 0.5
+            for j in range(3):
+                axes[0, j].plot(t, sig["qpos"][0, :, 0, j], style, color="C0", lw=lw, alpha=alpha)
+                axes[1, j].plot(t, sig["kp"][0, :, j], style, color="C3", lw=lw, alpha=alpha)
+        for j, name in enumerate(("yaw", "shoulder", "elbow")):
+            for i in range(2):
+                axes[i, j].axvspan(VIA_TIME - WINDOW, VIA_TIME + WINDOW, color="0.9")
+                axes[i, j].axvline(VIA_TIME, color="0.5", lw=0.8)
+                axes[i, j].grid(alpha=0.3)
+            axes[0, j].plot(VIA_TIME, Q_VIA[j], "o", color="k", ms=4)
+            axes[0, j].set_title(f"joint {j + 1} ({name})", fontsize=9)
+            axes[1, j].set_yscale("log")
+            axes[1, j].set_ylim(8, 1200)
+            axes[1, j].set_xlabel("time (s)")
+        axes[0, 0].set_ylabel("q (rad), lowest friction")
+        axes[1, 0].set_ylabel("K_p (Nm/rad)")
+        fig.suptitle("phantom-gains: joint trajectories and gain schedules (dashed initial, solid learned)", fontsize=10)
+        fig.tight_layout()
+        fig.savefig(out, dpi=100)
+        plt.close(fig)
+        return out
 
 
 register("phantom-gains", PhantomGains, description=PhantomGains.description, tags=PhantomGains.tags)

@@ -33,7 +33,7 @@ import numpy as np
 
 from pi2_dist.core.dmp import DMP, Trajectory
 from pi2_dist.core.registry import register
-from pi2_dist.core.task import Layout, Signals, Task
+from pi2_dist.core.task import Layout, RenderSpec, Signals, Task
 
 from . import quadruped_model as qm
 
@@ -202,11 +202,11 @@ class QuadrupedGap(Task):
         ok = res.ok & np.all(np.isfinite(traj.y), axis=(1, 2))
         return signals, ok
 
-    def render_spec(self, theta: np.ndarray):
-        """``(model, state0, ctrl (S,nu), camera)`` of the noiseless rollout of ``theta (D,B)``."""
+    def render_spec(self, theta: np.ndarray) -> RenderSpec:
+        """The noiseless rollout of ``theta (D,B)`` seen from the side."""
         sim = self.simulator()
         traj = self._dmp.run(np.asarray(theta, float)[None])
-        return sim.model, sim.initial_state(qpos=self.initial_qpos()), self.controls(traj)[0], "side"
+        return RenderSpec(sim.model, sim.initial_state(qpos=self.initial_qpos()), self.controls(traj)[0], "side")
 
     # --- cost -------------------------------------------------------------------------------
     def cost(self, signals: Signals) -> tuple[np.ndarray, np.ndarray]:
@@ -217,9 +217,46 @@ class QuadrupedGap(Task):
 
     # --- figures ------------------------------------------------------------------------------
     def plot_run(self, run_dir: Path, out_dir: Path) -> list[Path]:
-        from .robot_plots import plot_quadruped_run
+        """The learning curve with the jump distance, and the trunk paths of θ₀ and the learned θ."""
+        from .robot_plots import plot_curve
 
-        return plot_quadruped_run(self, Path(run_dir), Path(out_dir))
+        run_dir, out_dir = Path(run_dir), Path(out_dir)
+        written = [plot_curve(self, run_dir, out_dir / "quadruped-curve.png", metric="jump_distance",
+                              label="jump distance (m)")]
+        if (run_dir / "theta.npy").is_file():
+            written.append(self.plot_paths({"initial (hand-made)": self.initial_theta(),
+                                            "learned": np.load(run_dir / "theta.npy")}, out_dir / "quadruped-path.png"))
+        return written
+
+    def plot_paths(self, thetas: dict, out: Path) -> Path:
+        """Side view: trunk path and final feet of each θ (label → ``(D,B)``; the first dashed), the gap drawn."""
+        from .robot_plots import noiseless_signals, pyplot
+
+        plt = pyplot()
+        fig, ax = plt.subplots(figsize=(6, 3))
+        gap, depth = self.gap, qm.PIT_DEPTH
+        ax.fill_between([-0.6, 0.0], -depth - 0.03, 0.0, color="0.6")
+        ax.fill_between([gap, 1.2], -depth - 0.03, 0.0, color="0.6")
+        ax.fill_between([0.0, gap], -depth - 0.03, -depth, color="C3", alpha=0.6)
+        for (label, theta), style in zip(thetas.items(), ("--", "-")):
+            _, sig = noiseless_signals(self, theta)
+            m = self.metrics(sig)
+            p = sig["trunk_pos"][0]
+            ax.plot(p[:, 0], p[:, 2], style, color="C0",
+                    label=f"{label}: {m['jump_distance'][0] * 100:.0f} cm, clears={int(m['clears_gap'][0])}")
+            for f in range(4):
+                ax.plot(sig["feet_x"][0, -1, f], 0.0, "v" if style == "-" else "x", color="k", ms=5)
+        ax.set_xlim(-0.6, 1.0)
+        ax.set_ylim(-0.3, 0.5)
+        ax.set_aspect("equal")
+        ax.set_xlabel("x (m)")
+        ax.set_ylabel("trunk z (m)")
+        ax.legend(fontsize=7, loc="upper left")
+        ax.set_title(f"quadruped-gap: trunk path, final feet (gap {gap * 100:.0f} cm)", fontsize=9)
+        fig.tight_layout()
+        fig.savefig(out, dpi=100)
+        plt.close(fig)
+        return out
 
 
 register("quadruped-gap", QuadrupedGap, description=QuadrupedGap.description, tags=QuadrupedGap.tags)

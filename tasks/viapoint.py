@@ -125,6 +125,13 @@ class ViaPointArmBase(Task):
     def metrics(self, signals: Signals) -> dict[str, np.ndarray]:
         return self._cost.metrics(signals)
 
+    def forward_kinematics(self, qpos: np.ndarray) -> np.ndarray:
+        """The end effector ``ee (..., 2)`` of the planar arm (equal links summing to 1 m)."""
+        return forward_kinematics(qpos)
+
+    def path_markers(self) -> dict[str, np.ndarray]:
+        return {"via-point G": VIA_POINT}
+
 
 class KinematicViaPointArm(ViaPointArmBase):
     """The paper's arm, simulated kinematically: the DMP output is the joint angle (pure numpy)."""

@@ -26,7 +26,7 @@ import numpy as np
 
 from pi2_dist.core.dmp import Trajectory
 from pi2_dist.core.registry import register
-from pi2_dist.core.task import Signals
+from pi2_dist.core.task import RenderSpec, RobotModel, Signals
 
 from . import planar_arm
 from .viapoint import ViaPointArmBase
@@ -56,6 +56,7 @@ class MuJoCoViaPointArm(ViaPointArmBase):
         super().__init__(n_dof, dt=timestep * substeps, **kw)
         self.name = f"viapoint-{n_dof}"
         self.substeps = substeps
+        self._inertia = planar_arm.driven_inertia(n_dof, mass=mass, armature=armature)
         self.xml = planar_arm.make_model(n_dof, mass=mass, armature=armature, omega=omega, zeta=zeta,
                                          timestep=timestep)
         self.model = f"tasks/{planar_arm.TEMPLATE} ({n_dof} links, generated)"
@@ -104,12 +105,15 @@ class MuJoCoViaPointArm(ViaPointArmBase):
                 v[bad] = np.nan
         return signals, res.ok
 
-    def render_spec(self, theta: np.ndarray):
-        """``(model, state0, ctrl (S,nu), camera)`` of the noiseless rollout of ``theta (D,B)``
-        (for ``pi2 render``)."""
+    def render_spec(self, theta: np.ndarray) -> RenderSpec:
+        """The noiseless rollout of ``theta (D,B)`` seen from above (for ``pi2 render``)."""
         sim = self.simulator()
         traj = self._dmp.run(np.asarray(theta, float)[None])
-        return sim.model, self._state0.copy(), self.controls(traj)[0], "top"
+        return RenderSpec(sim.model, self._state0.copy(), self.controls(traj)[0], "top")
+
+    def robot_model(self) -> RobotModel:
+        """This arm, its servos tracking the joint targets, for ``--robot sim``."""
+        return RobotModel(xml=self.xml, substeps=self.substeps, inertia=self._inertia.copy())
 
     def describe(self) -> str:
         return (super().describe() + f"; MuJoCo h={self.layout.dt / self.substeps:g} s x {self.substeps} substeps")

@@ -7,8 +7,9 @@ initial θ) or of a checkpointed update (``--update N``: ``DIR/thetas/update_N.n
 package ``libosmesa6``, CPU, ≈ 20 frames/s at 320×240) or ``egl``; this module picks osmesa when
 ``libOSMesa`` is installed, else egl, unless ``MUJOCO_GL`` is already set.
 
-A task is renderable when it defines ``render_spec(theta) -> (model, state0 (nstate,), ctrl (S,nu),
-camera)``: the same open-loop controls its ``execute`` simulates. GIFs are written with ``imageio``
+A task is renderable when its :meth:`~pi2_dist.core.task.Task.render_spec` gives a scene
+(:class:`~pi2_dist.core.task.RenderSpec`: model, ``state0 (nstate,)``, ``ctrl (S,nu)``, camera): the
+same open-loop controls its ``execute`` simulates. GIFs are written with ``imageio``
 (pillow), MP4 with ``imageio-ffmpeg`` — both in the ``render`` extra (``pip install -e '.[render]'``).
 """
 
@@ -129,7 +130,10 @@ def render_frames(task, theta: np.ndarray, *, width: int = 320, height: int = 24
     """RGB frames ``(H,W,3) uint8`` of the noiseless rollout of ``theta`` (``slowmo`` > 1 slows it)."""
     import mujoco
 
-    model, state0, ctrl, camera = task.render_spec(theta)
+    spec = task.render_spec(theta)
+    if spec is None:
+        raise ValueError(f"task {task.name} has no MuJoCo scene (its render_spec gives none)")
+    model, state0, ctrl, camera = spec
     data = mujoco.MjData(model)
     mujoco.mj_setState(model, data, np.asarray(state0, float), mujoco.mjtState.mjSTATE_FULLPHYSICS)
     mujoco.mj_forward(model, data)
@@ -191,8 +195,8 @@ def render(
     if name is None:
         fail(f"{run_dir}: the run directory does not name its task; pass --task")
     t = task_or_fail(name)
-    if not hasattr(t, "render_spec"):
-        fail(f"task {name} cannot be rendered (it has no MuJoCo scene: no render_spec)")
+    if t.render_spec(t.initial_theta()) is None:
+        fail(f"task {name} cannot be rendered (it has no MuJoCo scene: its render_spec gives none)")
     theta = run_theta(run_dir, t, update)
     try:
         frames = render_frames(t, theta, width=width, height=height, fps=fps, slowmo=slowmo)

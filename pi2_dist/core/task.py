@@ -8,13 +8,20 @@ execution (as in dmpbbo), so a robot driver that records the same signals reuses
 Rollout statuses: ``ok``; ``diverged`` (NaN/inf state or simulator warnings — the rollout is
 reported, not raised, and the learner leaves it out of the update); ``rejected`` and ``aborted``
 (robot workers).
+
+Optional hooks, with defaults that mean "the task has none", are what the rest of the package
+asks a task instead of naming it: :meth:`Task.robot_reference` (what a robot tracks),
+:meth:`Task.robot_model` (what ``--robot sim`` simulates), :meth:`Task.forward_kinematics` (the
+end effector, for robot drivers that measure joint angles only), :meth:`Task.render_spec`
+(``pi2 render``), :meth:`Task.path_markers` and :meth:`Task.plot_run` (``pi2 plot``).
 """
 
 from __future__ import annotations
 
 import abc
 from dataclasses import dataclass, field
-from typing import ClassVar
+from pathlib import Path
+from typing import Any, ClassVar, NamedTuple
 
 import numpy as np
 
@@ -48,6 +55,28 @@ class RolloutBatch:
     status: list[str]  # (K,) one of STATUSES
     metrics: dict[str, np.ndarray] = field(default_factory=dict)  # name -> (K,), e.g. via_error
     reason: list[str] = field(default_factory=list)  # (K,) empty for ok rollouts
+
+
+class RenderSpec(NamedTuple):
+    """What ``pi2 render`` replays: the open-loop controls a task's ``execute`` simulates."""
+
+    model: Any  # mujoco.MjModel
+    state0: np.ndarray  # (nstate,) full physics state to start from (mjSTATE_FULLPHYSICS)
+    ctrl: np.ndarray  # (S, nu) controls per simulation step
+    camera: str  # name of a camera of the model
+
+
+@dataclass(frozen=True)
+class RobotModel:
+    """What ``--robot sim`` drives as a robot: a MuJoCo arm with one position actuator per policy
+    DOF (its control is the joint target), stepped ``substeps`` times per policy step."""
+
+    xml: str  # MJCF text
+    substeps: int  # simulation steps per policy step
+    #: ``(D,)`` inertia (kg m²) each joint drives; the simulated motors' torque limits scale with its root
+    inertia: np.ndarray
+    #: sensor whose first two values are recorded as the signal ``ee``
+    end_effector: str = "end_effector"
 
 
 class Task(abc.ABC):
@@ -116,6 +145,41 @@ class Task(abc.ABC):
         status = ["ok" if o else "diverged" for o in ok]
         reason = ["" if o else "simulation diverged (non-finite state or cost)" for o in ok]
         return RolloutBatch(q=q, phi=phi, status=status, metrics=mets, reason=reason)
+
+    # --- optional hooks (robots, rendering, figures) ------------------------------------------
+    def robot_reference(self, traj: Trajectory, k: int) -> dict:
+        """Rollout ``k`` of ``traj`` as a robot tracks it: ``home (D,)`` and joint targets ``q, qd,
+        qdd (N,D)``, optionally ``gains``: name → ``(N,D)`` (a gain schedule the robot applies).
+        Default: the DMP output as joint targets from ``home = y0``. A task whose DMP output is
+        not joint targets (e.g. targets and log gains) maps it here."""
+        return {"home": self.dmp().y0, "q": traj.y[k], "qd": traj.yd[k], "qdd": traj.ydd[k]}
+
+    def robot_model(self) -> RobotModel | None:
+        """The arm ``--robot sim`` simulates for this task, or None (the default): the simulated
+        robot cannot run it."""
+        return None
+
+    def forward_kinematics(self, qpos: np.ndarray) -> np.ndarray | None:
+        """End-effector signal ``ee (..., k)`` from joint angles ``qpos (..., D)`` (what a robot
+        driver that measures joint angles only records as ``ee``), or None (the default): the
+        task has no kinematic model."""
+        return None
+
+    def render_spec(self, theta: np.ndarray) -> RenderSpec | None:
+        """The scene of the noiseless rollout of ``theta (D,B)`` for ``pi2 render``, or None (the
+        default): the task has no MuJoCo scene."""
+        return None
+
+    def path_markers(self) -> dict[str, np.ndarray]:
+        """Points to mark on the figure of end-effector paths, label → ``(2,)`` (e.g. a via-point);
+        default none."""
+        return {}
+
+    def plot_run(self, run_dir: Path, out_dir: Path) -> list[Path]:
+        """The task's own figures of a run directory (``curve.csv``, ``theta.npy``) written into
+        ``out_dir``; returns the files written. Default: none (``pi2 plot`` draws the learning
+        curve and the end-effector paths of every task)."""
+        return []
 
     def describe(self) -> str:
         lay = self.layout

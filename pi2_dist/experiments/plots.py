@@ -2,9 +2,10 @@
 
 - :func:`plot_curves` — Fig. 1 a, c, e: learning curves, mean ± 1 std over seeds, log cost axis,
   one panel per compare directory (one per DOF count), with the via-point error underneath.
-- :func:`plot_paths` — Fig. 1 b, d, f: end-effector paths after learning, via-point marked.
+- :func:`plot_paths` — Fig. 1 b, d, f: end-effector paths after learning, with the points the task
+  marks (:meth:`~pi2_dist.core.task.Task.path_markers`: the via-point).
 - :func:`plot_dirs` — what ``pi2 plot DIR…`` calls: redraws from compare or run directories, and
-  calls ``task.plot_run(run_dir, out_dir)`` for tasks that define it.
+  adds the task's own figures (:meth:`~pi2_dist.core.task.Task.plot_run`).
 """
 
 from __future__ import annotations
@@ -106,14 +107,6 @@ def end_effector_path(task, theta: np.ndarray) -> np.ndarray | None:
     return np.asarray(ee, float)[0]
 
 
-def via_point(task) -> np.ndarray | None:
-    if "viapoint" in getattr(task, "tags", ()):
-        from tasks.viapoint import VIA_POINT
-
-        return VIA_POINT
-    return None
-
-
 def _draw_paths(ax, task, thetas: dict[str, np.ndarray], title: str) -> bool:
     p0 = end_effector_path(task, task.initial_theta())
     if p0 is None:
@@ -122,9 +115,8 @@ def _draw_paths(ax, task, thetas: dict[str, np.ndarray], title: str) -> bool:
     for algo, th in thetas.items():
         p = end_effector_path(task, th)
         ax.plot(p[:, 0], p[:, 1], color=COLORS.get(algo, None), lw=1.4, label=LABELS.get(algo, algo))
-    G = via_point(task)
-    if G is not None:
-        ax.plot(*G, marker="x", color="k", ms=9, mew=2, ls="none", label="via-point G")
+    for label, point in task.path_markers().items():
+        ax.plot(*np.asarray(point, float)[:2], marker="x", color="k", ms=9, mew=2, ls="none", label=label)
     ax.plot(0, 0, marker="o", color="k", ms=4, ls="none")
     ax.set_aspect("equal")
     ax.set_xlabel("x [m]")
@@ -190,8 +182,7 @@ def plot_run(d: Path, out_dir: Path) -> list[Path]:
             written.append(out_dir / "path.png")
             fig.savefig(written[-1], dpi=90)
         plt.close(fig)
-        if hasattr(task, "plot_run"):
-            written += list(task.plot_run(d, out_dir) or [])
+        written += list(task.plot_run(d, out_dir) or [])
     return written
 
 
@@ -237,10 +228,9 @@ def plot_dirs(dirs: list[Path], out_dir: Path, *, name: str | None = None) -> li
         for d in compares:  # task-specific figures of each algorithm's first seed
             doc = load_compare(d)
             task = registry.make(doc["task"])
-            if hasattr(task, "plot_run"):
-                for algo, a in doc["algos"].items():
-                    run_dir = d / algo / f"seed{a['seeds'][0]}"
-                    written += list(task.plot_run(run_dir, out_dir / f"{d.name}-{algo}") or [])
+            for algo, a in doc["algos"].items():
+                run_dir = d / algo / f"seed{a['seeds'][0]}"
+                written += list(task.plot_run(run_dir, out_dir / f"{d.name}-{algo}") or [])
     for d in runs:
         written += plot_run(d, out_dir / d.name if len(runs) > 1 or compares else out_dir)
     return written

@@ -593,6 +593,7 @@ class Ros2Arm(RobotDriver):
         _check_name("ROS 2 node name", self.node_name)
         _check_namespace(self.node_namespace)
         self.session = None
+        self.task = None  # the task of the last prepare: its forward kinematics give ee
         self._states: list[tuple[float, np.ndarray, np.ndarray]] = []  # (arrival, position, velocity)
         self._lock = threading.Lock()
         self._seq = 0
@@ -612,6 +613,7 @@ class Ros2Arm(RobotDriver):
         if initial_reference(task).get("gains"):
             raise ValueError(f"task {task.name} sends a gain schedule; a JointTrajectory controller takes joint "
                              "targets only (write a driver that applies ref.gains)")
+        self.task = task
         if self.session is not None:
             return
         try:
@@ -739,14 +741,17 @@ class Ros2Arm(RobotDriver):
         qpos = np.stack([np.interp(times, ts, P[:, j]) for j in range(P.shape[1])], axis=1)
         qvel = np.stack([np.interp(times, ts, V[:, j]) for j in range(V.shape[1])], axis=1)
         qacc = (qvel - np.vstack([np.zeros((1, qvel.shape[1])), qvel[:-1]])) / ref.dt
-        return {"qpos": qpos, "qvel": qvel, "qacc": qacc, "ee": self.end_effector(qpos)}
+        signals = {"qpos": qpos, "qvel": qvel, "qacc": qacc}
+        ee = self.end_effector(qpos)
+        if ee is not None:
+            signals["ee"] = np.asarray(ee, float)
+        return signals
 
-    def end_effector(self, qpos: np.ndarray) -> np.ndarray:
-        """``(N,2)`` end-effector position from joint angles; default: the via-point tasks' planar arm
-        (equal links summing to 1 m). Override for your robot's kinematics."""
-        from tasks.viapoint import forward_kinematics
-
-        return forward_kinematics(qpos)
+    def end_effector(self, qpos: np.ndarray) -> np.ndarray | None:
+        """``ee (N, ...)`` from the measured joint angles ``qpos (N,D)``, or None (no ``ee`` is recorded);
+        default: the task's :meth:`~pi2_dist.core.task.Task.forward_kinematics` (for the via-point tasks
+        the planar arm of equal links summing to 1 m). Override for your robot's kinematics."""
+        return None if self.task is None else self.task.forward_kinematics(qpos)
 
     def stop(self) -> None:
         if self.session is not None:

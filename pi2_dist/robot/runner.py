@@ -6,8 +6,9 @@ seeds, the protocol, the learner are shared with simulation) and hands each assi
 here instead of to the simulator. Per rollout, one at a time:
 
 1. reference: ``θ + ε`` of the rollout (:func:`~pi2_dist.sim.execute.rollout_params`) through the
-   task's DMP gives joint targets ``q, q̇, q̈ (N,D)`` at the task's rate (a task may map its DMP
-   output differently, e.g. to targets and gains, with a ``robot_reference(traj, k)`` method);
+   task's DMP gives joint targets ``q, q̇, q̈ (N,D)`` at the task's rate (the task's
+   :meth:`~pi2_dist.core.task.Task.robot_reference`; a task may map its DMP output differently,
+   e.g. to targets and gains);
 2. limits: :func:`~pi2_dist.robot.driver.check_reference` against the driver's position, velocity
    and torque limits; a violation is **not executed** and returns ``rejected`` with the reason;
 3. the operator (``--confirm``): ``skip`` → ``rejected`` ("operator skipped it"), never executed;
@@ -57,12 +58,10 @@ class RobotBatch:
 
 
 def reference_dict(task, traj, k: int) -> dict:
-    """Rollout ``k`` of ``traj`` for a robot: the task's ``robot_reference`` if it has one, else the DMP
-    output as joint targets (``home = y0``)."""
-    hook = getattr(task, "robot_reference", None)
-    if hook is not None:
-        return dict(hook(traj, k))
-    return {"home": task.dmp().y0, "q": traj.y[k], "qd": traj.yd[k], "qdd": traj.ydd[k]}
+    """Rollout ``k`` of ``traj`` for a robot: the task's
+    :meth:`~pi2_dist.core.task.Task.robot_reference` (by default the DMP output as joint targets,
+    ``home = y0``)."""
+    return dict(task.robot_reference(traj, k))
 
 
 def initial_reference(task) -> dict:

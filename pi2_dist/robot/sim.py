@@ -1,8 +1,9 @@
-"""``--robot sim``: the reference robot driver, the MuJoCo via-point arm stepped in wall-clock time.
+"""``--robot sim``: the reference robot driver, a task's MuJoCo arm stepped in wall-clock time.
 
-It is the arm of :mod:`tasks.viapoint_mujoco` (the model :mod:`tasks.planar_arm` generates for the
-task: position servos at ``h = 2 ms``, ``substeps`` per policy step) driven the way a robot is: the
-reference arrives as joint targets at the task's rate, the servo target is interpolated linearly
+It drives the arm the task gives as its :meth:`~pi2_dist.core.task.Task.robot_model` (the MuJoCo
+via-point arms give theirs: position servos at ``h = 2 ms``, ``substeps`` per policy step) the way
+a robot is driven: the reference arrives as joint targets at the task's rate, the servo target is
+interpolated linearly
 between samples, each policy step is paced to the wall clock (``sleep`` until ``(t+1)·dt`` after the
 start), the motors saturate at the torque limit, and the recorded signals carry sensor noise
 (encoders ``qpos``/``qvel``, an end-effector tracker ``ee``; ``qacc`` is differentiated from the
@@ -37,10 +38,9 @@ SAFETY_MARGIN = 0.1  # rad beyond the position limits at which a moving arm is s
 
 
 class SimRobot(RobotDriver):
-    """The simulated via-point arm as a robot (see the module docstring)."""
+    """A task's simulated arm as a robot (see the module docstring)."""
 
     home_time = 0.3
-    tasks = ("viapoint-2", "viapoint-10", "viapoint-50")
 
     def __init__(self, *, noise_scale: float | None = None, seed: int | None = None, home_time: float | None = None,
                  realtime: bool = True) -> None:
@@ -52,24 +52,49 @@ class SimRobot(RobotDriver):
         self.realtime = realtime
         self.task_name = ""
         self.model = self.data = None
+        self.inertia = None
         self.executed = 0  # movements tracked to completion or abort (not homing)
+        self._tasks: tuple[str, ...] | None = None
+
+    @property
+    def tasks(self) -> tuple[str, ...]:
+        """The registered tasks that give a :meth:`~pi2_dist.core.task.Task.robot_model` (advertised
+        when the worker gets no ``--tasks``); a task that cannot be built is left out."""
+        if self._tasks is None:
+            from pi2_dist.core import registry
+
+            names = []
+            for name in registry.names():
+                try:
+                    if registry.make(name).robot_model() is not None:
+                        names.append(name)
+                except Exception as e:  # noqa: BLE001 - one broken task must not keep the robot from the others
+                    log.warning("--robot sim: leaving out task %s (%s: %s)", name, type(e).__name__, e)
+            self._tasks = tuple(names)
+        return self._tasks
 
     # --- setup ----------------------------------------------------------------------------------
     def prepare(self, task) -> None:
         if self.model is not None and task.name == self.task_name:
             return
-        xml, substeps = getattr(task, "xml", None), getattr(task, "substeps", None)
-        if not isinstance(xml, str) or not isinstance(substeps, int) or not task.name.startswith("viapoint-"):
-            raise ValueError(f"--robot sim drives the MuJoCo via-point arms (viapoint-2/10/50), not {task.name}")
+        spec = task.robot_model()
+        if spec is None:
+            raise ValueError(f"--robot sim cannot drive {task.name}: the task gives no robot_model() "
+                             f"(tasks that do: {', '.join(self.tasks) or 'none'})")
         import mujoco
 
+        self.task_name = ""  # set again once the new arm is complete
         self.mj = mujoco
-        self.model = mujoco.MjModel.from_xml_string(xml)
+        self.model = mujoco.MjModel.from_xml_string(spec.xml)
         self.data = mujoco.MjData(self.model)
-        self.substeps = substeps
+        self.substeps = int(spec.substeps)
         self.h = float(self.model.opt.timestep)
         self.D = int(self.model.nu)
-        self.ee_sensor = self.model.sensor("end_effector").adr[0]
+        self.inertia = np.asarray(spec.inertia, float)
+        if self.inertia.shape != (self.D,) or not np.all(self.inertia > 0):
+            raise ValueError(f"task {task.name}: robot_model().inertia has shape {self.inertia.shape} (or values "
+                             f"<= 0); the model has {self.D} actuators")
+        self.ee_sensor = self.model.sensor(spec.end_effector).adr[0]
         # the motors saturate at the torque limit, as real ones do
         self.model.actuator_forcelimited[:] = 1
         tl = self.torque_limits()
@@ -80,11 +105,9 @@ class SimRobot(RobotDriver):
 
     def torque_limits(self) -> np.ndarray:
         """``(D,)``: :data:`TORQUE_LIMIT` at joint 0, the others scaled by ``√(inertia they drive)``
-        (about twice the servo torques of the via-point task's exploration at σ₀)."""
-        from tasks.planar_arm import driven_inertia
-
-        inertia = driven_inertia(self.D)
-        return TORQUE_LIMIT * np.sqrt(inertia / inertia[0])
+        (the task's ``robot_model().inertia``; for the via-point arms about twice the servo torques
+        of their exploration at σ₀)."""
+        return TORQUE_LIMIT * np.sqrt(self.inertia / self.inertia[0])
 
     def limits(self) -> Limits:
         D = self.D
