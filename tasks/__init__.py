@@ -1,9 +1,3 @@
-"""Registered tasks. Importing this package registers every task with :mod:`pi2_dist.core.registry`."""
-
-import importlib.util
-
-from . import viapoint  # noqa: F401  (registers viapoint-kin-*)
-
-for _mod in ("viapoint_mujoco", "quadruped_gap", "phantom_gains"):  # MuJoCo tasks (modules import mujoco lazily)
-    if importlib.util.find_spec(f"{__name__}.{_mod}") is not None:
-        importlib.import_module(f"{__name__}.{_mod}")
+"""The built-in tasks, one module per family; each registers its tasks with
+:mod:`pi2_dist.core.registry` on import, and is named by a ``pi2_dist.tasks`` entry point in
+``pyproject.toml`` (the registry imports the modules through those entry points)."""

@@ -451,6 +451,10 @@ def register(app: typer.Typer) -> None:
         load_plugins()
     except Exception as e:
         fail(f"{ENV}: cannot import {e.name if isinstance(e, ImportError) else ''} ({type(e).__name__}: {e})")
+    try:  # the pi2_dist.tasks entry points, now: a broken one is one line before any command starts
+        registry.load()
+    except registry.TaskLoadError as e:
+        fail(str(e))
     app.command("router")(router_cmd)
     app.command("worker")(worker_cmd)
     app.command("learner")(learner_cmd)

@@ -1,8 +1,10 @@
 """Extra task modules named by the ``PI2_PLUGINS`` environment variable (comma-separated module
 names, importable from ``sys.path``/``PYTHONPATH``); importing one registers its tasks.
 
-Loaded by the CLI and by every spawned worker process (the variable is inherited), so a learner
-and its workers see the same tasks. Used by the fault tests (a task whose simulation diverges).
+Installed packages register their tasks through ``pi2_dist.tasks`` entry points
+(:mod:`pi2_dist.core.registry`); ``PI2_PLUGINS`` is for modules that are not installed, such as the
+tests' own tasks (a task whose simulation diverges). Loaded by the CLI and by every spawned worker
+process (the variable is inherited), so a learner and its workers see the same tasks.
 """
 
 from __future__ import annotations
