@@ -50,13 +50,9 @@ def run_task(run_dir: Path) -> str | None:
     """Task name recorded in a run directory (``config.toml``, ``run.json``, ``config.json``, ``meta.json``)."""
     toml = run_dir / "config.toml"
     if toml.is_file():
+        from pi2_dist.core.toml import tomllib
+
         try:
-            import tomllib
-        except ImportError:  # Python 3.10
-            tomllib = None
-        try:
-            if tomllib is None:
-                raise ValueError("no tomllib")
             doc = tomllib.loads(toml.read_text())
             for d in (doc, doc.get("run", {}), doc.get("learner", {})):
                 if isinstance(d, dict) and isinstance(d.get("task"), str):
@@ -77,9 +73,9 @@ def run_task(run_dir: Path) -> str | None:
 
 def run_updates(run_dir: Path) -> int | None:
     """Number of updates U of the run (``config.toml`` [run] updates), if recorded."""
-    try:
-        import tomllib
+    from pi2_dist.core.toml import tomllib
 
+    try:
         doc = tomllib.loads((run_dir / "config.toml").read_text())
         u = doc.get("run", doc).get("updates")
         return int(u) if isinstance(u, int) else None

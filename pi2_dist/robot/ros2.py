@@ -49,6 +49,8 @@ from collections.abc import Callable
 
 import numpy as np
 
+from pi2_dist.protocol.keys import DEFAULT_ENDPOINT
+
 from .driver import Aborted, Reference, RobotDriver, Signals
 
 log = logging.getLogger("pi2.robot")
@@ -554,7 +556,7 @@ class Ros2Arm(RobotDriver):
     """A ROS 2 arm behind a ``joint_trajectory_controller`` on rmw_zenoh (module docstring).
 
     Settings (class attributes, or the environment): ``connect`` (``PI2_ROS2_CONNECT``, the robot's
-    Zenoh router, default ``tcp/127.0.0.1:7447``), ``domain`` (``PI2_ROS2_DOMAIN``, 0), ``joints``
+    Zenoh router, default :data:`~pi2_dist.protocol.keys.DEFAULT_ENDPOINT`), ``domain`` (``PI2_ROS2_DOMAIN``, 0), ``joints``
     (``PI2_ROS2_JOINTS``, comma-separated; default: as the joint states name them), ``command_topic``
     (``PI2_ROS2_COMMAND``, ``/joint_trajectory_controller/joint_trajectory``), ``state_topic``
     (``PI2_ROS2_STATES``, ``/joint_states``), ``node_name`` / ``node_namespace`` (``PI2_ROS2_NODE``,
@@ -563,7 +565,7 @@ class Ros2Arm(RobotDriver):
     rmw_zenoh Jazzy 0.2.0–0.2.3 instead of the current one). Subclasses must give :meth:`limits`.
     """
 
-    connect = "tcp/127.0.0.1:7447"
+    connect = DEFAULT_ENDPOINT
     domain = 0
     joints: tuple[str, ...] = ()
     command_topic = "/joint_trajectory_controller/joint_trajectory"
