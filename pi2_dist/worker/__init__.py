@@ -1,1 +1,3 @@
-"""Worker side: regenerate noise from seeds, run rollouts, report costs."""
+"""The simulation worker over Zenoh (:mod:`.service`, ``pi2 worker``): takes a run's jobs and its own
+tickets, regenerates the noise from the seeds, runs the rollouts (:mod:`pi2_dist.sim.execute`) and puts
+back per-step costs."""
