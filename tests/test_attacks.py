@@ -370,8 +370,7 @@ def _many_ghosts(fleet, run: str, when: str):
                  join_lines=joins, max_members=members, ghosts_that_missed_a_deadline=missed,
                  tokens_while_learner_ran=rep.get("tokens_while_learner_ran"))
     # the ghosts hold tickets until backups or deadlines free them: measured x1.8-x8.1 mid-run and x5.5-x14
-    # declared before the learner, on 2 busy cores (x38-x69 before a ticket's clock started at its sending
-    # and a late newcomer kept its seat)
+    # declared before the learner, on 2 busy cores
     assert ratio < 30, ratio
     _no_crash(fleet)
 
