@@ -10,6 +10,7 @@ import pytest
 
 from pi2_dist.core import noise, pi2
 from pi2_dist.core.dmp import DMP
+from support import references
 
 
 def _problem(seed, K=7, N=30, D=4, B=6, diag=False):
@@ -25,11 +26,11 @@ def _problem(seed, K=7, N=30, D=4, B=6, diag=False):
 @pytest.mark.parametrize("diag", [False, True])
 def test_fast_pi2_update_matches_reference(seed, diag):
     p = _problem(seed, diag=diag)
-    np.testing.assert_allclose(pi2.update(**p), pi2.update_reference(**p), rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(pi2.update(**p), references.update_reference(**p), rtol=1e-12, atol=1e-12)
     Meps = pi2.project_noise(p["eps"], p["g"], p["R"])
-    np.testing.assert_allclose(Meps, pi2.project_noise_reference(p["eps"], p["g"], p["R"]), rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(Meps, references.project_noise_reference(p["eps"], p["g"], p["R"]), rtol=1e-12, atol=1e-12)
     c = pi2.control_costs(p["theta"], Meps, p["R"])
-    np.testing.assert_allclose(c, pi2.control_costs_reference(p["theta"], Meps, p["R"]), rtol=1e-12)
+    np.testing.assert_allclose(c, references.control_costs_reference(p["theta"], Meps, p["R"]), rtol=1e-12)
     total = p["phi"] + p["q"].sum(1) + c.sum(1)
     np.testing.assert_allclose(pi2.total_costs(p["theta"], p["eps"], p["q"], p["phi"], p["g"], p["R"]), total,
                                rtol=1e-12)

@@ -7,7 +7,7 @@ from hypothesis import strategies as st
 
 from pi2_dist.core import pi2
 from pi2_dist.core.dmp import DMP
-from pi2_dist.core.pi2_loop import update_loop
+from support.references import update_loop
 
 
 def problem(seed=0, K=6, N=12, D=3, B=5, R_scale=1.0):

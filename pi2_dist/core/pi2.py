@@ -3,14 +3,13 @@
 Shapes: ``D`` degrees of freedom, ``B`` basis functions per DOF, ``K`` rollouts, ``N`` time steps.
 The policy command of DOF ``d`` at step ``t`` is ``g_tᵀ(θ_d + ε_{t,d})``.
 
-A plain loop transcription of the same table lives in :mod:`pi2_dist.core.pi2_loop`; the tests
-demand agreement to ~1e-12 between the two.
-
 Fast path: ``M_t`` has rank one, so ``M_t ε_{t,k,d} = a_{k,t,d} · R⁻¹g_t`` with the scalar
 ``a = g_tᵀε / (g_tᵀR⁻¹g_t)``. :func:`update` works on ``a (K,N,D)`` only — one pass over ε, no
 ``(K,N,D,B)`` temporaries — and expands the control cost
-``½(θ_d + a r_t)ᵀR(θ_d + a r_t) = ½θ_dᵀRθ_d + a θ_dᵀR r_t + ½a² r_tᵀR r_t``. :func:`update_reference`
-is the direct vectorized form (projected noise materialized); the tests check the two agree to 1e-12.
+``½(θ_d + a r_t)ᵀR(θ_d + a r_t) = ½θ_dᵀRθ_d + a θ_dᵀR r_t + ½a² r_tᵀR r_t``.
+
+The tests hold :func:`update` equal to two oracles kept in ``tests/support/references.py``: Table I
+as plain loops (to 1e-12) and the direct vectorized form with ``M_t ε`` materialized (to 1e-12).
 """
 
 from __future__ import annotations
@@ -18,10 +17,10 @@ from __future__ import annotations
 import numpy as np
 
 __all__ = ["projections", "project_noise", "control_costs", "cost_to_go", "probabilities", "update",
-           "update_reference", "total_costs", "project_noise_reference", "control_costs_reference"]
+           "update_with_totals", "projection", "total_costs"]
 
 
-def _check(theta, eps, q, phi, g, w, R, *, eps_finite: bool = True):
+def _check(theta, eps, q, phi, g, w, R):
     theta = np.asarray(theta, dtype=float)
     eps = np.asarray(eps, dtype=float)
     q = np.asarray(q, dtype=float)
@@ -45,9 +44,8 @@ def _check(theta, eps, q, phi, g, w, R, *, eps_finite: bool = True):
         raise ValueError(f"w must be (N,B)=({N},{B}), got shape {w.shape}")
     if R.shape != (B, B):
         raise ValueError(f"R must be (B,B)=({B},{B}), got shape {R.shape}")
-    for name, a in (("theta", theta), ("eps", eps), ("q", q), ("phi", phi), ("g", g), ("w", w), ("R", R)):
-        if name == "eps" and not eps_finite:
-            continue  # checked by the caller on g_tᵀε (non-finite ε always gives a non-finite g_tᵀε)
+    # ε is checked by the caller on g_tᵀε (non-finite ε always gives a non-finite g_tᵀε)
+    for name, a in (("theta", theta), ("q", q), ("phi", phi), ("g", g), ("w", w), ("R", R)):
         if not np.all(np.isfinite(a)):
             raise ValueError(f"{name} has non-finite entries")
     if K < 1:
@@ -60,14 +58,6 @@ def projections(g: np.ndarray, R: np.ndarray) -> np.ndarray:
     Rinv_g = np.linalg.solve(R, g.T).T  # (N,B): R⁻¹ g_t
     denom = np.sum(g * Rinv_g, axis=1)  # (N,):  g_tᵀ R⁻¹ g_t
     return Rinv_g[:, :, None] * g[:, None, :] / denom[:, None, None]
-
-
-def project_noise_reference(eps: np.ndarray, g: np.ndarray, R: np.ndarray) -> np.ndarray:
-    """:func:`project_noise` as first written (reference of the fast path)."""
-    Rinv_g = np.linalg.solve(R, g.T).T
-    denom = np.sum(g * Rinv_g, axis=1)
-    s = np.sum(eps * g[None, :, None, :], axis=-1)
-    return (s / denom[None, :, None])[..., None] * Rinv_g[None, :, None, :]
 
 
 _SOLVED: list = []  # one entry: (g, R, R⁻¹g, g_tᵀR⁻¹g_t) of the last call (a run keeps g and R)
@@ -109,12 +99,6 @@ def control_costs(theta: np.ndarray, Meps: np.ndarray, R: np.ndarray) -> np.ndar
     d = np.diagonal(R)
     if np.array_equal(R, np.diag(d)):  # diagonal R (the usual c·I): one pass, no (K,N,D,B) temporaries
         return 0.5 * np.einsum("kndb,b,kndb->kn", u, d, u)
-    return 0.5 * np.sum((u @ R) * u, axis=(-1, -2))
-
-
-def control_costs_reference(theta: np.ndarray, Meps: np.ndarray, R: np.ndarray) -> np.ndarray:
-    """:func:`control_costs` as first written (reference of the fast path)."""
-    u = theta[None, None] + Meps  # (K,N,D,B)
     return 0.5 * np.sum((u @ R) * u, axis=(-1, -2))
 
 
@@ -166,8 +150,7 @@ def update(
     Returns:
         ``(D,B)`` the update δθ; apply it as ``θ ← θ + δθ`` (step 5).
 
-    Computed on the rank-one form of ``M_t`` (module docstring); :func:`update_reference` is the
-    direct form.
+    Computed on the rank-one form of ``M_t`` (module docstring).
     """
     return update_with_totals(theta, eps, q, phi, g, w, R, h)[0]
 
@@ -177,7 +160,7 @@ def update_with_totals(theta, eps, q, phi, g, w, R, h: float = 10.0, *, a: np.nd
     :func:`total_costs` returns: the optimizer's reuse ranking). ``a (K,N,D)``: the projection
     scalars of ``eps`` (:func:`projection`) when computed beforehand — the learner does that while the
     rollouts run, since they do not depend on the costs."""
-    theta, eps, q, phi, g, w, R = _check(theta, eps, q, phi, g, w, R, eps_finite=False)
+    theta, eps, q, phi, g, w, R = _check(theta, eps, q, phi, g, w, R)
     N = eps.shape[1]
     if a is None:
         a, r = _projection_scalars(eps, g, R)  # 2.1: M_t ε = a r_t, a (K,N,D), r (N,B)
@@ -225,38 +208,3 @@ def total_costs(theta, eps, q, phi, g, R) -> np.ndarray:
     a, r = _projection_scalars(eps, g, np.asarray(R, float))
     return phi + q.sum(axis=1) + _control_costs_rank1(theta, a, r, np.asarray(R, float)).sum(axis=1)
 
-
-def update_reference(
-    theta: np.ndarray,
-    eps: np.ndarray,
-    q: np.ndarray,
-    phi: np.ndarray,
-    g: np.ndarray,
-    w: np.ndarray,
-    R: np.ndarray,
-    h: float = 10.0,
-) -> np.ndarray:
-    """One PI² parameter update δθ (Table I, steps 2–4), with ``M_t ε`` materialized: the reference of
-    :func:`update` (same arguments and result up to rounding).
-
-    Args:
-        theta: ``(D,B)`` current parameters.
-        eps: ``(K,N,D,B)`` exploration noise of each rollout and time step.
-        q: ``(K,N)`` state cost per rollout and step (as reported by workers).
-        phi: ``(K,)`` terminal cost per rollout.
-        g: ``(N,B)`` basis vectors ``g_t``.
-        w: ``(N,B)`` kernel activations ``w_t^m`` for step 4's time averaging.
-        R: ``(B,B)`` control-cost matrix (positive definite).
-        h: temperature of the softmax (Table I's 1/λ after min–max normalization).
-
-    Returns:
-        ``(D,B)`` the update δθ; apply it as ``θ ← θ + δθ`` (step 5).
-    """
-    theta, eps, q, phi, g, w, R = _check(theta, eps, q, phi, g, w, R)
-    N = eps.shape[1]
-    Meps = project_noise_reference(eps, g, R)  # 2.1: M_t ε, (K,N,D,B)
-    S = cost_to_go(q, phi, control_costs_reference(theta, Meps, R))  # 2.2, (K,N)
-    P = probabilities(S, h)  # 2.3, (K,N)
-    dtheta_t = np.sum(P[:, :, None, None] * Meps, axis=0)  # 3.1, (N,D,B)
-    weights = (N - np.arange(N))[:, None] * w  # 4: (N-i) w_{t_i}^m, (N,B)
-    return np.sum(weights[:, None, :] * dtheta_t, axis=0) / np.sum(weights, axis=0)[None, :]
