@@ -212,7 +212,12 @@ class DMP:
         return maps, free
 
     def integrate_reference(self, f: np.ndarray, n_steps: int | None = None) -> Trajectory:
-        """The semi-implicit Euler loop, step by step: the reference of :meth:`integrate`.
+        """The semi-implicit Euler loop, step by step.
+
+        Product code, not only the tests' reference of :meth:`integrate`: :meth:`linear_map` builds the
+        fast path's map with it, and ``PI2_DMP_REFERENCE=1`` (:attr:`fast_path`) makes :meth:`integrate`
+        run it instead of the map, for fleets of mixed CPU families: elementwise IEEE arithmetic gives
+        the same bits on every CPU, the map's BLAS product may not.
 
         With ``n_steps > N`` the system runs on with zero forcing (to check convergence).
         """

@@ -167,8 +167,8 @@ def batch_noise(
     """Stacked :func:`rollout_noise` for several rollout indices → ``(K,N,D,B)``, bit for bit.
 
     Fast path (``step`` and ``rollout`` modes without ``cov_factor``): each rollout's draw is scaled
-    and written once into the preallocated result (``out``, if given, of shape ``(K,N,D,B)``);
-    :func:`batch_noise_reference` stacks :func:`rollout_noise` and is what the tests compare with.
+    and written once into the preallocated result (``out``, if given, of shape ``(K,N,D,B)``). The
+    other cases go through :func:`batch_noise_reference`, which the tests also hold the fast path to.
     """
     sigma = np.asarray(sigma, dtype=float)
     if cov_factor is not None or mode not in ("step", "rollout") or sigma.ndim != 1:
@@ -205,7 +205,12 @@ def batch_noise_reference(
     run_seed: int, update: int, indices, *, sigma: np.ndarray, n_steps: int, n_basis: int, mode: str,
     active: np.ndarray | None = None, cov_factor: np.ndarray | None = None,
 ) -> np.ndarray:
-    """Stacked :func:`rollout_noise` for several rollout indices → ``(K,N,D,B)`` (the reference)."""
+    """Stacked :func:`rollout_noise` for several rollout indices → ``(K,N,D,B)``, one rollout at a time.
+
+    Product code: :func:`batch_noise` runs it for ``basis`` mode and correlated noise (``cov_factor``),
+    which its fast path does not cover; for the other modes it is the reference the tests hold the
+    fast path to, bit for bit.
+    """
     return np.stack([
         rollout_noise(run_seed, update, int(i), sigma=sigma, n_steps=n_steps, n_basis=n_basis, mode=mode,
                       active=active, cov_factor=cov_factor)

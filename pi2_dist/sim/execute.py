@@ -37,7 +37,11 @@ def rollout_params(task: Task, *, run_seed: int, update: int, theta, sigma, nois
 
 def rollout_params_reference(task: Task, *, run_seed: int, update: int, theta, sigma, noise_mode: str, indices,
                              cov_factor=None, explicit=None) -> np.ndarray:
-    """:func:`rollout_params` one rollout at a time (the reference of its fast path; equal bit for bit)."""
+    """:func:`rollout_params` one rollout at a time, equal to it bit for bit.
+
+    Product code: :func:`rollout_params` runs it for explicit parameters (``explicit``, e.g. CMA-ES's
+    samples); without them it is the reference the tests hold the fast path to.
+    """
     dmp = task.dmp()
     theta = np.asarray(theta, float)
     N, B = dmp.n_steps, dmp.n_basis

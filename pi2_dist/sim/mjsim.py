@@ -219,7 +219,13 @@ class Simulator:
 
     # --- the plain reference ------------------------------------------------------------------
     def run_reference(self, ctrl, *, state0=None, record_every: int = 1) -> SimResult:
-        """Simulate with a Python ``mj_step`` loop that does what ``mujoco.rollout`` does."""
+        """Simulate with a Python ``mj_step`` loop that does what ``mujoco.rollout`` does.
+
+        Part of the simulator's API, not only the tests' reference of :meth:`run`: a task can run
+        through it (``tasks.viapoint_mujoco``'s ``execute(..., reference=True)``), and the author of a
+        new model can check :meth:`run` against it (the module docstring says what their bitwise
+        equality relies on).
+        """
         ext, s0 = self._inputs(ctrl, state0, record_every)
         K, S1, _ = ext.shape
         m = self.model
