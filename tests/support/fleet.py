@@ -52,9 +52,13 @@ def reference(task: str, updates: int, rollouts: int, seed: int, reuse: int | No
     return tuple(row.cost for row in opt.curve), batches
 
 
-def costs(out: Path) -> tuple[float, ...]:
+def curve_rows(out: Path) -> list[dict]:
     with open(out / "curve.csv") as f:
-        return tuple(float(r["cost"]) for r in csv.DictReader(f))
+        return list(csv.DictReader(f))
+
+
+def costs(out: Path) -> tuple[float, ...]:
+    return tuple(float(r["cost"]) for r in curve_rows(out))
 
 
 def rollout_rows(out: Path) -> list[dict]:
@@ -71,15 +75,17 @@ def updates_done(out: Path) -> int:
 
 def audit(out: Path, task: str, updates: int, rollouts: int, seed: int, reuse: int | None = None) -> dict:
     """What a run directory says against the calm in-process run: ``identical`` (curve costs equal bit
-    for bit, NaN == NaN), ``updates_lost`` (updates missing from curve.csv), ``lost`` / ``doubled`` /
+    for bit, NaN == NaN, row for row), ``updates_lost`` (update numbers 0…U that no row of curve.csv
+    carries: a row written twice does not stand in for a missing one), ``lost`` / ``doubled`` /
     ``extra`` rollouts (``(update, index)`` pairs of rollouts.csv against the batches run in-process)."""
     want, batches = reference(task, updates, rollouts, seed, reuse)
-    got = costs(out)
+    rows = curve_rows(out)
+    got = [float(r["cost"]) for r in rows]
     keys = [(int(r["update"]), int(r["index"])) for r in rollout_rows(out)]
     expected = {(u, i) for u, idx in batches.items() for i in idx}
     return {
         "identical": len(got) == len(want) and bool(np.array_equal(np.array(got), np.array(want), equal_nan=True)),
-        "updates_lost": len(want) - len(set(range(len(got))) & set(range(len(want)))),
+        "updates_lost": len(set(range(len(want))) - {int(r["update"]) for r in rows}),
         "lost": len(expected - set(keys)), "doubled": len(keys) - len(set(keys)), "extra": len(set(keys) - expected),
     }
 
