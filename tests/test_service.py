@@ -59,6 +59,27 @@ def assert_same_curve(out: Path, task: str, updates: int, rollouts: int, seed: i
     assert got == want, f"curve differs from the in-process run\n{log[-3000:]}"
 
 
+def test_the_fleet_audit_counts_update_numbers_not_rows(tmp_path):
+    """The audit of the fault tests (``support.fleet.audit``): a complete run directory is clean; one
+    whose curve.csv holds an update twice and misses another (as many rows as updates) loses an update."""
+    from support.fleet import audit, reference
+
+    want, batches = reference(KIN, 3, 4, 0)
+
+    def run_dir(updates) -> Path:
+        d = tmp_path / "-".join(map(str, updates))
+        d.mkdir()
+        (d / "curve.csv").write_text("update,cost\n" + "".join(f"{u},{want[u]!r}\n" for u in updates))
+        (d / "rollouts.csv").write_text("update,index\n" + "".join(f"{u},{i}\n" for u in sorted(batches)
+                                                                   for i in batches[u]))
+        return d
+
+    clean = {"identical": True, "updates_lost": 0, "lost": 0, "doubled": 0, "extra": 0}
+    assert audit(run_dir([0, 1, 2, 3]), KIN, 3, 4, 0) == clean
+    assert audit(run_dir([0, 1, 1, 3]), KIN, 3, 4, 0)["updates_lost"] == 1
+    assert audit(run_dir([0, 1, 3]), KIN, 3, 4, 0) == {**clean, "identical": False, "updates_lost": 1}
+
+
 # --- pi2 local -------------------------------------------------------------------------------------
 @pytest.mark.parametrize("workers", [1, 2])
 def test_local_matches_inprocess(tmp_path, workers):
@@ -80,9 +101,8 @@ def test_other_algorithms_over_the_wire(tmp_path):
     """pi2-cma sends a covariance factor, cma-es explicit samples; both runs at once, each 2 workers."""
     from pi2_dist.optim.factory import algo_names
 
-    algos = [a for a in ("pi2-cma", "cma-es") if a in algo_names()]
-    if not algos:
-        pytest.skip("pi2-cma / cma-es are not registered")
+    algos = ("pi2-cma", "cma-es")
+    assert set(algos) <= set(algo_names())
     procs = {a: subprocess.Popen([*PI2, "local", "--task", KIN, "--workers", "2", "--updates", "3", "--rollouts", "8",
                                   "--seed", "2", "--out", str(tmp_path / a), "--algo", a, "--no-progress"],
                                  stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True) for a in algos}
@@ -475,25 +495,46 @@ def test_config_toml_with_flags_overriding_it(tmp_path):
 
 
 def test_ctrl_c_on_pi2_local_then_resume_it(tmp_path):
-    out = tmp_path / "run"
-    cmd = [*PI2, "local", "--task", KIN, "--workers", "2", "--updates", "40", "--rollouts", "6", "--seed", "14",
-           "--out", str(out), "--no-progress"]
-    # a terminal's Ctrl-C reaches the whole process group (learner, router and workers)
-    p = subprocess.Popen(cmd, start_new_session=True, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    """Ctrl-C in the middle of a ``pi2 local`` run, then ``--resume``: the curve of one uninterrupted run
+    and every rollout in rollouts.csv once. The workers are held with SIGSTOP before the Ctrl-C, so the
+    run cannot end first."""
+    import re
+
+    from support import tasks
+    from support.fleet import env
+
+    out, log_path = tmp_path / "run", tmp_path / "local.log"
+    U = 60  # each update of the slow arm sleeps >= 20 ms: more than a second of run left after 2 updates
+    cmd = [*PI2, "local", "--task", tasks.SLOW, "--workers", "2", "--updates", str(U), "--rollouts", "6", "--seed",
+           "14", "--out", str(out), "--no-progress"]
+    with open(log_path, "w") as f:  # a terminal's Ctrl-C reaches the whole process group (learner, router, workers)
+        p = subprocess.Popen(cmd, start_new_session=True, stdout=f, stderr=subprocess.STDOUT, env=env())
+    log = lambda: log_path.read_text()  # noqa: E731
+    pids = []
     try:
-        wait_for(lambda: (out / "checkpoint.npz").exists(), 60, "the run to start")
+        wait_for(lambda: updates_done(out) >= 2, 60, "2 updates")
+        pids = [int(re.search(rf"local-{i} pid (\d+)", log()).group(1)) for i in (0, 1)]
+        for pid in pids:
+            os.kill(pid, signal.SIGSTOP)  # no rollout is run from here on
+        held = updates_done(out)
+        assert p.poll() is None and held < U + 1, log()  # the run is held in the middle
         os.killpg(p.pid, signal.SIGINT)
-        log, _ = p.communicate(timeout=30)
+        for pid in pids:  # the SIGTERM of pi2 local's shutdown reaches them
+            os.kill(pid, signal.SIGCONT)
+        p.wait(30)
     finally:
         if p.poll() is None:
             os.killpg(p.pid, signal.SIGKILL)
-    if p.returncode == 0:
-        pytest.skip("the run finished before Ctrl-C arrived")
-    assert p.returncode == 130 and "Traceback" not in log and "pi2 local --resume" in log, log
+    assert p.returncode == 130 and "Traceback" not in log() and "pi2 local --resume" in log(), log()
+    stopped_at = updates_done(out)
+    assert held <= stopped_at < U + 1, (held, stopped_at)
     r = subprocess.run([*PI2, "local", "--resume", str(out), "--workers", "1", "--no-progress"], capture_output=True,
-                       text=True, timeout=90)
+                       text=True, timeout=120, env=env())
     assert r.returncode == 0, r.stderr
-    assert_same_curve(out, KIN, 40, 6, 14, r.stderr)
+    assert_same_curve(out, KIN, U, 6, 14, r.stderr)  # the same arm without the sleep: the same curve
+    ups = [int(ln.split(",")[0]) for ln in (out / "rollouts.csv").read_text().splitlines()[1:]]
+    assert ups.count(0) == 7 and all(ups.count(u) == 2 for u in range(1, U)) and ups.count(U) == 1
+    assert len(ups) == 7 + 2 * (U - 1) + 1
 
 
 def test_a_worker_that_never_delivers_costs_one_deadline_not_one_per_update(fleet, tmp_path):
