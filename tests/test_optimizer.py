@@ -159,3 +159,41 @@ def test_prefetched_noise_gives_the_same_bits(algo):
             opt.tell(b.update, r.q, r.phi, r.status, r.metrics)
         runs.append((np.asarray(opt.theta).tobytes(), [row.cost for row in opt.curve]))
     assert runs[0] == runs[1]
+
+
+@pytest.mark.parametrize("algo", ["pi2", "cma-es"])
+def test_checkpoint_meta_encodes_one_curve_row_per_update_and_is_json_dumps(algo, monkeypatch):
+    """state()'s meta is json.dumps of the state with the whole curve, after every update and after a
+    load_state of another curve, while each update's checkpoint encodes only the row it added."""
+    import json
+
+    from pi2_dist.optim.factory import make_optimizer
+
+    task = registry.make("viapoint-kin-2")
+    opt = make_optimizer(algo, task, n_updates=12, n_rollouts=4, n_reuse=1, seed=2)
+    encoded = []
+    dumps = json.dumps
+
+    def counting(obj, *a, **kw):
+        if isinstance(obj, dict) and "cost" in obj:
+            encoded.append(obj["update"])
+        return dumps(obj, *a, **kw)
+
+    def meta_of(o):
+        return dumps({**o._state_meta(), "curve": [row.__dict__ for row in o.curve]})
+
+    monkeypatch.setattr(json, "dumps", counting)
+    for u in range(13):
+        encoded.clear()
+        st = opt.state()
+        # the row of the update before, once; after the load all rows, once
+        assert encoded == (list(range(7)) if u == 7 else list(range(u))[-1:])
+        assert str(st["meta"]) == meta_of(opt)
+        step(task, opt)
+        if u == 6:  # back to this checkpoint (6 rows), its costs changed (a rollback whose rows differ)
+            meta = json.loads(str(st["meta"]))
+            meta["curve"] = [{**row, "cost": row["cost"] + 1.0} for row in meta["curve"]]
+            opt.load_state({**st, "meta": np.array(dumps(meta))})
+            step(task, opt)
+    encoded.clear()
+    assert str(opt.state()["meta"]) == meta_of(opt) and encoded == [12]

@@ -136,7 +136,7 @@ class PI2:
         self._reuse_phi = np.zeros(0)
         self._open: Batch | None = None
         self._prefetched: tuple | None = None  # (batch, ε, projection scalars or None) of prefetch()
-        self._curve_cache: list[tuple[CurveRow, str]] = []  # curve rows and their JSON (state())
+        self._curve_cache: tuple[int, CurveRow | None, str] = (0, None, "[")  # rows, last row, JSON so far
 
     @classmethod
     def for_task(cls, task: Task, **kw) -> "PI2":
@@ -285,14 +285,20 @@ class PI2:
                 "skipped_updates": self.skipped_updates, "seed": self.seed, "K": self.K, "n_reuse": self.n_reuse}
 
     def _curve_json(self) -> str:
-        """The curve as a JSON list; each row is encoded once (rows are never changed after their
-        update), so a checkpoint per update costs O(1) Python work instead of O(updates)."""
-        cache = self._curve_cache
-        n = len(cache)
-        if n > len(self.curve) or (n and cache[n - 1][0] is not self.curve[n - 1]):  # curve replaced (load)
-            cache.clear()
-        cache.extend((row, json.dumps(row.__dict__)) for row in self.curve[len(cache):])
-        return "[" + ", ".join(text for _, text in cache) + "]"
+        """The curve as a JSON list. Rows are never changed after their update, so each is encoded
+        once, onto the cached text of the rows before it (``_curve_cache``: how many rows it holds,
+        the last of them, the text without its closing bracket): a checkpoint per update encodes one
+        row, not the whole curve. A curve that no longer holds that last row (replaced by
+        :meth:`load_state`) is encoded anew."""
+        n, last, text = self._curve_cache
+        curve = self.curve
+        if n > len(curve) or (n and curve[n - 1] is not last):
+            n, text = 0, "["
+        if len(curve) > n:
+            new = ", ".join(json.dumps(row.__dict__) for row in curve[n:])
+            text = text + (", " if n else "") + new
+            self._curve_cache = (len(curve), curve[-1], text)
+        return text + "]"
 
     def state(self) -> dict[str, np.ndarray]:
         head = json.dumps(self._state_meta())
