@@ -94,3 +94,93 @@ def test_rollout_rows_survive_concurrent_appends_and_failed_writes(tmp_path, mon
         rows = list(csv.DictReader(f))
     keys = [(r["update"], r["index"]) for r in rows]
     assert len(keys) == len(set(keys)) == lr._rows_queued == lr.rollout_rows
+
+
+# --- curve.csv and the learner meta grow by one update's worth of work per update ------------------
+
+def _row(u, **metrics):
+    from pi2_dist.optim.optimizer import CurveRow
+
+    return CurveRow(u, 5 * u, 1.0 / (u + 3), 0.3 - 1e-3 * u, {"via_error": 0.01 * u, **metrics}, 6)
+
+
+def test_curve_csv_grows_by_the_new_rows_and_reads_as_a_whole_rewrite(tmp_path, monkeypatch):
+    """A learner's sequence of write_curve calls (one more row each, its extras with it) formats only
+    the new row each time, and the file is after every call byte for byte the whole rewrite; a new
+    column, a rollback, a file changed by someone else, a new process or a failed append rewrite it."""
+    import builtins
+
+    from pi2_dist.optim import rundir
+    from support.references import write_curve_whole
+
+    formatted = []
+    cells = rundir._row_cells
+    monkeypatch.setattr(rundir, "_row_cells", lambda r, *a: (formatted.append(r.update), cells(r, *a))[1])
+    path, want = tmp_path / "curve.csv", tmp_path / "want.csv"
+    curve, extra = [], {}
+
+    def write(rows):
+        formatted.clear()
+        rundir.write_curve(path, list(curve), dict(extra))  # the learner hands copies of its lists
+        write_curve_whole(want, curve, extra)
+        assert path.read_bytes() == want.read_bytes()
+        assert formatted == list(rows)
+
+    write([])  # before the first update: the header
+    for u in range(120):
+        curve.append(_row(u))
+        extra[u] = {"wall": 0.25 * u, "workers": 2}
+        write([u])  # the first row brings its metric column: the file is written anew, then appended
+    curve.append(_row(120, success=1.0))  # a new metric column
+    write(range(121))
+    curve.append(_row(121, success=0.0))
+    write([121])
+    del curve[100:]  # a rollback to update 100: those rows again, new objects
+    for u in range(100, 122):
+        extra.pop(u, None)
+    write(range(100))
+    for u in range(100, 110):
+        curve.append(_row(u))
+        extra[u] = {"wall": 99.0 + u, "workers": 3}
+        write([u])
+    extra[109] = {"wall": 1.0, "workers": 3}  # the last row's extras replaced
+    write(range(110))
+    extra[500] = {"note": 1}  # an extra of an update without a row brings a column
+    write(range(110))
+    with open(path, "a", newline="") as f:  # someone else's row
+        f.write("999,0,0.0,0.0,0\r\n")
+    write(range(110))
+    rundir._WRITTEN.clear()  # a new process (a resumed run)
+    write(range(110))
+    curve.append(_row(110))
+    write([110])
+
+    real_open = builtins.open
+
+    def full_disk(file, mode="r", *a, **kw):
+        f = real_open(file, mode, *a, **kw)
+        if str(file) == str(path) and "a" in mode:
+            f.write("111,555,0.1")  # half a row, then the disk is full
+            f.close()
+            raise OSError("No space left on device")
+        return f
+
+    before = path.read_bytes()
+    curve.append(_row(111))
+    monkeypatch.setattr(builtins, "open", full_disk)
+    with pytest.raises(OSError):
+        rundir.write_curve(path, list(curve), dict(extra))
+    monkeypatch.setattr(builtins, "open", real_open)
+    assert path.read_bytes() == before  # no half-written row
+    write(range(112))  # written anew after the failure
+
+
+def test_read_curve_leaves_out_a_row_being_appended(tmp_path):
+    from pi2_dist.optim.rundir import read_curve, write_curve
+
+    path = tmp_path / "curve.csv"
+    write_curve(path, [_row(0), _row(1)])
+    with open(path, "a", newline="") as f:
+        f.write("2,10,0.2")  # a row not yet complete
+    assert [r["update"] for r in read_curve(path)] == [0.0, 1.0]
+

@@ -2,7 +2,8 @@
 
 Nothing in the package uses them. :func:`update_loop` is Table I as plain loops (one statement per line
 of the table, no broadcasting tricks); :func:`update_reference` is the direct vectorized form of
-:func:`pi2_dist.core.pi2.update` with ``M_t ε`` materialized.
+:func:`pi2_dist.core.pi2.update` with ``M_t ε`` materialized; :func:`write_curve_whole` writes
+``curve.csv`` in one go, as the appending writer's output must read.
 """
 
 from __future__ import annotations
@@ -92,3 +93,20 @@ def update_reference(theta, eps, q, phi, g, w, R, h: float = 10.0) -> np.ndarray
     dtheta_t = np.sum(P[:, :, None, None] * Meps, axis=0)  # 3.1, (N,D,B)
     weights = (N - np.arange(N))[:, None] * w  # 4: (N-i) w_{t_i}^m, (N,B)
     return np.sum(weights[:, None, :] * dtheta_t, axis=0) / np.sum(weights, axis=0)[None, :]
+
+
+def write_curve_whole(path, curve, extra=None) -> None:
+    """``curve.csv`` written whole, row by row: what :func:`pi2_dist.optim.rundir.write_curve`'s appends
+    must add up to, byte for byte."""
+    import csv
+
+    metric_names = sorted({k for r in curve for k in r.metrics})
+    extra_names = sorted({k for e in (extra or {}).values() for k in e})
+    with open(path, "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["update", "rollouts", "cost", "sigma", "n_used", *metric_names, *extra_names])
+        for r in curve:
+            e = (extra or {}).get(r.update, {})
+            w.writerow([r.update, r.rollouts, repr(float(r.cost)), repr(float(r.sigma)), r.n_used,
+                        *[repr(float(r.metrics.get(k, math.nan))) for k in metric_names],
+                        *[e.get(k, "") for k in extra_names]])
