@@ -1,5 +1,6 @@
 """The learner's background writer: newest checkpoint wins, writes are spaced, errors are logged and
-re-raised only if no later write succeeded."""
+re-raised only if no later write succeeded. curve.csv and the checkpoint's learner meta: each write
+does the work of the new updates only, and gives the bytes of a whole rewrite."""
 
 import threading
 import time
@@ -184,3 +185,43 @@ def test_read_curve_leaves_out_a_row_being_appended(tmp_path):
         f.write("2,10,0.2")  # a row not yet complete
     assert [r["update"] for r in read_curve(path)] == [0.0, 1.0]
 
+
+def test_learner_meta_encodes_the_new_extras_only_and_equals_json_dumps(tmp_path, monkeypatch):
+    """checkpoint.save with the learner's meta (its per-update extras growing by one entry) encodes one
+    entry per save and writes json.dumps's text; a rollback, a replaced newest entry, a non-string key
+    or a meta without extras give the same text too."""
+    import json
+
+    import numpy as np
+
+    from pi2_dist.learner import checkpoint
+
+    encoded = []
+    entry = checkpoint._entry_json
+    monkeypatch.setattr(checkpoint, "_entry_json", lambda k, v: (encoded.append(k), entry(k, v))[1])
+    state = {"theta": np.zeros((2, 3))}
+    extra = {}
+
+    def save(entries, meta=None):
+        meta = meta if meta is not None else {"run_id": "r", "rollout_rows": 7 * len(extra), "elapsed": 0.5,
+                                              "extra": {str(k): v for k, v in extra.items()}}
+        encoded.clear()
+        checkpoint.save(tmp_path, state, meta)
+        with np.load(tmp_path / checkpoint.CHECKPOINT, allow_pickle=False) as z:
+            assert str(z["learner_meta"]) == json.dumps(meta)
+        assert encoded == [str(u) for u in entries]
+
+    save([])
+    for u in range(60):
+        extra[u] = {"wall": round(0.1 * u, 6), "update_s": 0.1, "workers": 2}
+        save([u])
+    for u in range(40, 60):  # a rollback to update 40
+        extra.pop(u, None)
+    save(range(40))
+    extra[40] = {"wall": 9.0, "update_s": 0.2, "workers": 1}
+    save([40])
+    extra[40] = {"wall": 9.5, "update_s": 0.2, "workers": 1}  # the newest entry replaced
+    save(range(41))
+    save([], {"run_id": "r", "extra": {0: {"wall": 1.0}}})  # json.dumps turns the key into "0"
+    save([], {"run_id": "r"})
+    save([], {"extra": {}, "run_id": "r"})

@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 import logging
 import os
+import threading
 import time
 from pathlib import Path
 
@@ -36,11 +37,61 @@ def save(run_dir: Path, opt_state: dict[str, np.ndarray], learner_meta: dict) ->
     path = Path(run_dir) / CHECKPOINT
     tmp = path.with_name(path.name + ".tmp")
     arrays = {_OPT + k: np.asarray(v) for k, v in opt_state.items()}
-    arrays["learner_meta"] = np.array(json.dumps(learner_meta))
+    arrays["learner_meta"] = np.array(_meta_json(path, learner_meta))
     with open(tmp, "wb") as f:
         np.savez(f, **arrays)
     os.replace(tmp, path)
     return path
+
+
+# checkpoint path -> (entries, last key, last value, JSON text so far without its closing brace) of the
+# "extra" mapping of the last learner meta written there; the newest few paths
+_EXTRA: dict[str, tuple[int, str, object, str]] = {}
+_EXTRA_MAX = 16
+_EXTRA_LOCK = threading.Lock()
+
+
+def _entry_json(key: str, value) -> str:
+    """One ``"key": value`` entry of a JSON object, as ``json.dumps`` writes it inside the object."""
+    return json.dumps(key) + ": " + json.dumps(value)
+
+
+def _meta_json(path: Path, meta: dict) -> str:
+    """``json.dumps(meta)``, the same text. When ``meta`` ends with ``"extra"`` (the learner's per-update
+    extras, one entry more per update), that mapping is encoded incrementally: its entries are final
+    once written (the learner only appends them, or drops the newest on a rollback), so only the entries
+    after the one encoded last for this ``path`` are encoded, onto the cached text of the ones before,
+    provided that entry is still in its place (same key, same value object). Otherwise, or for a key
+    that is not a string, the mapping is encoded anew."""
+    extra = meta.get("extra")
+    if not isinstance(extra, dict) or next(reversed(meta)) != "extra":
+        return json.dumps(meta)
+    key = os.path.abspath(path)
+    with _EXTRA_LOCK:
+        n, last_key, last_value, text = _EXTRA.pop(key, (0, "", None, "{"))
+    new = []
+    if n and len(extra) >= n:
+        items = reversed(extra.items())
+        new = [next(items) for _ in range(len(extra) - n)]
+        k, v = next(items)
+        if k != last_key or v is not last_value:
+            n = 0
+    else:
+        n = 0
+    if n == 0:
+        new, text = list(reversed(extra.items())), "{"
+    new.reverse()
+    if not all(isinstance(k, str) for k, _ in new):
+        return json.dumps(meta)
+    if new:
+        text += (", " if n else "") + ", ".join(_entry_json(k, v) for k, v in new)
+        last_key, last_value = new[-1]
+    with _EXTRA_LOCK:
+        _EXTRA[key] = (len(extra), last_key, last_value, text)
+        while len(_EXTRA) > _EXTRA_MAX:
+            del _EXTRA[next(iter(_EXTRA))]
+    rest = json.dumps({k: v for k, v in meta.items() if k != "extra"})
+    return (rest[:-1] + ", " if len(meta) > 1 else "{") + '"extra": ' + text + "}}"
 
 
 def load(run_dir: Path) -> tuple[dict[str, np.ndarray], dict]:
