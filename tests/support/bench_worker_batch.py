@@ -1,6 +1,6 @@
 """A worker batch's fixed costs: the DMP fast path and the worker batch, fast vs reference.
 
-    nice -n 10 .venv/bin/python scripts/bench_worker_batch.py            # markdown tables on stdout
+    cd tests && nice -n 10 ../.venv/bin/python -m support.bench_worker_batch    # markdown tables on stdout
 
 Same process, interleaved rounds (the machine is shared): each number is the median over rounds of
 the best of a few ``timeit`` repeats. "reference" swaps in :meth:`DMP.integrate_reference`,
