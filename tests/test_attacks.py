@@ -311,11 +311,13 @@ def test_oversized_results_are_refused_and_memory_stays_bounded(fleet):
     from pi2_dist.transport.session import MAX_MESSAGE_SIZE
 
     ep = _honest(fleet, delay="0.02")
-    twin = _learn(fleet, ep, "twin7", updates=50)
+    # 150 updates: the attacker encodes and sends eight payloads of 64 MiB while the learner runs, which
+    # takes seconds on a loaded machine
+    twin = _learn(fleet, ep, "twin7", updates=150)
     n, sizes = 2, ((64 << 20) + 1, MAX_MESSAGE_SIZE + 1)
     _attack(fleet, "big", "oversize", ep, "r7", "--ids", "w0,nobody", "--count", str(n), "--bytes",
             ",".join(map(str, sizes)), "--period", "0.05")
-    hit = _learn(fleet, ep, "r7", updates=50)
+    hit = _learn(fleet, ep, "r7", updates=150)
     rep = _report(fleet, "big")
     assert rep["sent"] == 2 * n * len(sizes), rep  # all of them while the learner ran
     assert hit.audit == CLEAN and twin.audit == CLEAN
