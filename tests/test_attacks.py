@@ -342,7 +342,8 @@ def _many_ghosts(fleet, run: str, when: str):
     # 25 rollouts per update (K=24, no reuse): a ghost given a rollout holds it until a worker that has
     # delivered backs it up (a newcomer's tickets are suspects), or, before any has, until an idle member's
     # copy of it comes back
-    flags = dict(updates=12, rollouts=24, reuse=0, extra=("--deadline", GHOST_DEADLINE))
+    # declared mid-run, 30 updates: the learner outlives the attacker declaring all its tokens (seconds)
+    flags = dict(updates=12 if when == "now" else 30, rollouts=24, reuse=0, extra=("--deadline", GHOST_DEADLINE))
     twin = _learn(fleet, ep, "twin8" + run[-1], **flags)
     _attack(fleet, "ghosts", "ghosts", ep, run, "--count", str(MANY), "--prefix", "g", "--answer", "none",
             "--when", when)

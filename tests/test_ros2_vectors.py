@@ -179,7 +179,7 @@ def test_gid_is_xxh3_128_of_the_token(token, gid):
 
 
 # --- attachments -------------------------------------------------------------------------------------------
-# The talker's first message, stamped 1745000000.123456789 s: docs/design.md "Publishers" (8 bytes sequence number
+# The talker's first message, stamped 1745000000.123456789 s: rmw_zenoh docs/design.md "Publishers" (8 bytes sequence number
 # LE, 8 bytes timestamp LE, 1 byte GID length = 16, 16 bytes GID); attachment_helpers.cpp ≥ Jazzy 0.2.4 /
 # Rolling 0.6.0 serializes int64, int64, std::array<uint8_t,16> with zenoh::ext::Serializer.
 TS = 1_745_000_000_123_456_789
