@@ -1,6 +1,6 @@
 """Worker tokens and names from a hostile peer: :func:`keys.parse_worker_token` returns
-:class:`~pi2_dist.protocol.keys.Capabilities` or raises :class:`~pi2_dist.protocol.keys.KeyError_`,
-never anything else (the learner's liveliness callback counts and ignores a KeyError_; any other
+:class:`~pi2_dist.protocol.keys.Capabilities` or raises :class:`~pi2_dist.protocol.keys.InvalidName`,
+never anything else (the learner's liveliness callback counts and ignores a InvalidName; any other
 exception was a crash of that callback), and :func:`keys.printable` is what reaches a log line."""
 
 from __future__ import annotations
@@ -10,7 +10,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from pi2_dist.protocol import keys
-from pi2_dist.protocol.keys import Capabilities, KeyError_, parse_worker_token, printable, worker_token
+from pi2_dist.protocol.keys import Capabilities, InvalidName, parse_worker_token, printable, worker_token
 
 HEAD = "pi2/v1/worker/"
 GOOD = HEAD + "w-1/kind=sim/concurrency=8/tasks=viapoint-kin-2,viapoint-2/noise=seed/waves=1"
@@ -76,13 +76,13 @@ def test_a_good_token_parses_and_old_and_newer_tokens_still_do():
     "",
 ])
 def test_malformed_and_wildcard_tokens_are_refused_with_a_key_error(bad):
-    with pytest.raises(KeyError_):
+    with pytest.raises(InvalidName):
         parse_worker_token(bad)
 
 
 def test_a_non_string_key_is_a_key_error_too():
     for bad in (None, b"pi2/v1/worker/w", 5):
-        with pytest.raises(KeyError_):
+        with pytest.raises(InvalidName):
             parse_worker_token(bad)  # type: ignore[arg-type]
 
 
@@ -102,7 +102,7 @@ def test_worker_token_round_trips(caps):
 def _only_key_error_or_caps(key: str) -> None:
     try:
         caps = parse_worker_token(key)
-    except KeyError_:
+    except InvalidName:
         return
     assert isinstance(caps, Capabilities)
     assert keys.NAME_RE.match(caps.worker) and caps.kind in keys.KINDS and caps.noise in keys.NOISE_SOURCES
@@ -163,9 +163,9 @@ def test_printable_is_always_short_printable_ascii(text, limit):
 
 
 def test_refusal_messages_are_escaped():
-    with pytest.raises(KeyError_) as e:
+    with pytest.raises(InvalidName) as e:
         parse_worker_token(HEAD + "w/kind=sim\x1b[2J/concurrency=1/tasks=a")
     assert "\x1b" not in str(e.value) and "\\x1b" in str(e.value)
-    with pytest.raises(KeyError_) as e:
+    with pytest.raises(InvalidName) as e:
         keys.check_name("run id", "evil\n" + "x" * 500)
     assert "\n" not in str(e.value) and len(str(e.value)) < 200

@@ -18,14 +18,14 @@ from hypothesis import strategies as st
 
 from pi2_dist.protocol import codec
 from pi2_dist.protocol.keys import Capabilities
-from pi2_dist.learner.scheduler import Row, Scheduler, Ticket, WorkerState
+from pi2_dist.learner.scheduler import AcceptedRollout, Scheduler, Ticket, WorkerState
 from support.scheduler_reference import ReferenceScheduler
 
 N = 5
 TASK = "viapoint-kin-2"
 
 
-def _row(r: Row) -> tuple:
+def _row(r: AcceptedRollout) -> tuple:
     return (r.q.tolist(), r.phi, r.status, r.reason, sorted(r.metrics.items()), r.start, r.end, r.worker)
 
 

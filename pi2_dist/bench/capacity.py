@@ -137,8 +137,8 @@ def run_capacity(cfg: BenchConfig, n_workers: int, *, updates: int | None = None
         finally:
             local_mode.stop_processes(procs[1:])
             local_mode.stop_processes(procs[:1])
-    measured = [u for u in sorted(learner.extra) if u >= 1]  # update 0 warms up
-    upd = [learner.extra[u]["update_s"] for u in measured]
+    measured = [u for u in sorted(learner.timing) if u >= 1]  # update 0 warms up
+    upd = [learner.timing[u]["update_s"] for u in measured]
     spans = []
     for u in measured:
         h = probe.handled.get(u, [])

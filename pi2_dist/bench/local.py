@@ -67,11 +67,11 @@ def run_local(cfg: BenchConfig, *, task_name: str | None = None, workers: int | 
     for k in range(1, len(timed.ends)):
         record(m, k, max(cfg.warmup, 1), timed.rows[k], timed.ends[k] - timed.ends[k - 1], timed.times[k])
     # latency: the learner's ask → tell, without the files written after it
-    m.update_s = [float(learner.extra[u]["update_s"]) for u in sorted(learner.extra) if u >= max(cfg.warmup, 1)]
+    m.update_s = [float(learner.timing[u]["update_s"]) for u in sorted(learner.timing) if u >= max(cfg.warmup, 1)]
     m.costs = [r.cost for r in curve]
     first = max(cfg.warmup, 1)
     spans = [busy[u] for u in sorted(busy) if u >= first]
-    gaps = [float(learner.extra[u]["update_s"]) - busy[u] for u in sorted(busy) if u >= first and u in learner.extra]
+    gaps = [float(learner.timing[u]["update_s"]) - busy[u] for u in sorted(busy) if u >= first and u in learner.timing]
     m.breakdown = {"worker_busy_ms_median": round(1e3 * statistics.median(spans), 3) if spans else None,
                    "messaging_and_learner_ms_median": round(1e3 * statistics.median(gaps), 3) if gaps else None,
                    **{f"seg_{k}": v for k, v in segments.items()}}

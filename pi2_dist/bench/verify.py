@@ -109,7 +109,7 @@ def run_one(cfg: BenchConfig, mode: str, rate: float, probation: int, updates: i
         wall = time.perf_counter() - t0
     learner, timed, trace = holder["learner"], holder["timed"], holder["trace"]
     return {"mode": mode, "rate": rate, "probation": probation, "wall": wall, "timed": timed, "trace": trace,
-            "update_s": {int(u): float(e["update_s"]) for u, e in learner.extra.items()},
+            "update_s": {int(u): float(e["update_s"]) for u, e in learner.timing.items()},
             "stats": dict(learner.verifier.stats), "costs": [r.cost for r in curve],
             "quarantined": learner.verifier.quarantined_workers(), "settled": holder.get("settled")}
 

@@ -201,11 +201,11 @@ def _run_config(config: Optional[Path], flags: dict, *, need_out: bool = True):
     if cfg.deadline <= 0:
         fail(f"--deadline must be > 0 seconds, got {cfg.deadline}")
     if cfg.run_id:
-        from pi2_dist.protocol.keys import KeyError_, check_name
+        from pi2_dist.protocol.keys import InvalidName, check_name
 
         try:
             check_name("run id", cfg.run_id)
-        except KeyError_ as e:
+        except InvalidName as e:
             fail(str(e))
     cfg.connect = _endpoints(list(cfg.connect), "--connect")
     if cfg.zenoh_config is not None and zconf is None:  # named in a TOML: check it like --config would

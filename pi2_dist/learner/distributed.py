@@ -41,7 +41,7 @@ from pi2_dist.optim.rundir import write_curve
 from pi2_dist.learner.verify import PROBATION, RATE, Check, Verifier, same_rows
 from pi2_dist.protocol import codec, keys
 from pi2_dist.protocol.keys import printable
-from pi2_dist.learner.scheduler import Row, Scheduler
+from pi2_dist.learner.scheduler import AcceptedRollout, Scheduler
 from pi2_dist.transport.session import BLOCK, guarded, make_config, open_session
 from pi2_dist.sim.execute import report_rollouts, rollout_params
 
@@ -174,14 +174,15 @@ class DistributedLearner:
         # when to regenerate the update's noise (opt.prefetch): right after the job broadcast — the learner
         # has a core of its own (workers elsewhere) — or once the first result is in, when the workers occupy
         # every core of this machine (pi2 local), so the learner does not slow them down
-        self.prefetch_at = "broadcast"
+        self.prefetch_on_first_result = False  # True: PI²'s noise is prefetched once the first result is in (else at the broadcast)
         self._prefetch_due = False
         self._rows: deque[list] = deque()  # rollouts.csv rows not yet on disk (appended with the next checkpoint)
         self._job_digest = ""
         self._batch = None
         self._stop = False
         meta = resume_meta or {}
-        self.extra: dict[int, dict] = {int(k): v for k, v in meta.get("extra", {}).items()}
+        # update → its curve.csv timing columns (wall, update_s, workers); "extra" in checkpoints
+        self.timing: dict[int, dict] = {int(k): v for k, v in meta.get("extra", {}).items()}
         self.rollout_rows = int(meta.get("rollout_rows", 0))  # rows on disk (the checkpoint's count)
         self._rows_queued = self.rollout_rows
         self.elapsed0 = float(meta.get("elapsed", 0.0))
@@ -229,7 +230,7 @@ class DistributedLearner:
         key = str(sample.key_expr)
         try:
             caps = keys.parse_worker_token(key)
-        except keys.KeyError_ as e:
+        except keys.InvalidName as e:
             self.rejects.add("token", str(e), "liveliness")
             return
         self._enqueue(self.control, ("up" if sample.kind == zenoh.SampleKind.PUT else "down", (caps, key)),
@@ -839,15 +840,15 @@ class DistributedLearner:
         self._record = {h.update: h for h in keep}
         self._applied = to - 1
         self._known = again
-        for u in [u for u in self.extra if u >= to]:
-            del self.extra[u]
+        for u in [u for u in self.timing if u >= to]:
+            del self.timing[u]
         self.rollbacks += 1
         log.warning("rolled back to update %d: from there on the run used results of a worker now quarantined "
                     "that were never checked; updates %d-%d run again", to, to, self.sched.update)
         self._unsent = None
         writer.submit(self._snapshot())
 
-    def _known_rows(self, b) -> dict[int, Row]:
+    def _known_rows(self, b) -> dict[int, AcceptedRollout]:
         """After a rollback: the rows of the update run again that its first run got from workers in
         good standing (the batch is the same, so they are still its results)."""
         h, self._known = self._known, None
@@ -909,12 +910,12 @@ class DistributedLearner:
                 "reassigned": self.sched.stats.reassigned, "rollbacks": self.rollbacks,
                 "verify": self.verifier.meta()}
         state = self._good_state = _copy(self.opt.state())
-        curve, extra, out = list(self.opt.curve), dict(self.extra), self.cfg.out  # rows are never mutated
+        curve, timing, out = list(self.opt.curve), dict(self.timing), self.cfg.out  # rows are never mutated
 
         def write() -> None:
             self._write_rollouts(upto)
-            write_curve(out / "curve.csv", curve, extra)
-            checkpoint.save(out, state, {**meta, "extra": {str(k): v for k, v in extra.items()}})
+            write_curve(out / "curve.csv", curve, timing)
+            checkpoint.save(out, state, {**meta, "extra": {str(k): v for k, v in timing.items()}})
 
         return write
 
@@ -990,7 +991,7 @@ class DistributedLearner:
             while not self.sched.workers and time.monotonic() < t_known and not self._stop:
                 self._drain(0.02)
             self._base_state = _copy(self.opt.state())
-            told = None  # the previous update's row: its bookkeeping waits until the next job is out
+            last_row = None  # the previous update's row: its bookkeeping waits until the next job is out
             while True:
                 if self.opt.done:  # the last update is applied: the checks still out, then its bookkeeping
                     # (its checkpoint says the run is complete: not written before the checks are settled —
@@ -998,10 +999,10 @@ class DistributedLearner:
                     final, self._unsent = self._unsent, None
                     if self._settled(on_tick, writer):
                         self._unsent = final
-                        if told is not None:
-                            self._after_update(writer, told, on_update)
+                        if last_row is not None:
+                            self._after_update(writer, last_row, on_update)
                         break
-                    told = None
+                    last_row = None
                     continue  # a lie found: rolled back, the run goes on
                 t0 = time.monotonic()
                 b = self.opt.ask()
@@ -1014,22 +1015,22 @@ class DistributedLearner:
                 self._backups_logged = 0
                 self._broadcast(b)
                 self._prefetch_due = hasattr(self.opt, "prefetch")
-                if self.prefetch_at == "broadcast":
+                if not self.prefetch_on_first_result:
                     self._prefetch()
-                if told is not None:
-                    self._after_update(writer, told, on_update)
-                    told = None
+                if last_row is not None:
+                    self._after_update(writer, last_row, on_update)
+                    last_row = None
                 self._gather(on_tick)
                 if self._rollback_to is not None:
                     self._roll_back(self._rollback_to, writer)
                     continue
                 row, rows = self._tell(b)
                 dt = time.monotonic() - t0
-                self.extra[row.update] = {"wall": round(self.elapsed(), 6), "update_s": round(dt, 6),
+                self.timing[row.update] = {"wall": round(self.elapsed(), 6), "update_s": round(dt, 6),
                                           "workers": len(self.sched.workers)}
                 self._queue_rollouts(b.update, rows)
                 self._unsent = self._snapshot()  # the state before the next ask
-                told = row
+                last_row = row
             writer.flush()
             final = self._batch.theta if self._batch is not None else getattr(self.opt, "theta", None)
             if final is not None:
@@ -1065,14 +1066,14 @@ class _Applied:
 
     update: int
     fingerprint: str
-    rows: list[tuple[int, Row]]
+    rows: list[tuple[int, AcceptedRollout]]
     verified: dict[int, bool]
-    _by_index: dict[int, Row] | None = None
+    _by_index: dict[int, AcceptedRollout] | None = None
 
     def unconfirmed_from(self, worker: str) -> bool:
         return any(r.worker == worker and not self.verified.get(i, False) for i, r in self.rows)
 
-    def row(self, index: int) -> Row | None:
+    def row(self, index: int) -> AcceptedRollout | None:
         if self._by_index is None:
             self._by_index = dict(self.rows)
         return self._by_index.get(index)

@@ -49,7 +49,7 @@ class Ticket:
 
 
 @dataclass
-class Row:
+class AcceptedRollout:
     """One accepted rollout: q ``(N,)``, its terminal cost and what the worker reported."""
 
     q: np.ndarray
@@ -170,7 +170,7 @@ class Scheduler:
         self.update = -1
         self.order: dict[int, int] = {}  # rollout index -> position in the batch
         self.pending: set[int] = set()  # read-only outside this class (``_queue`` mirrors it)
-        self.done: dict[int, Row] = {}
+        self.done: dict[int, AcceptedRollout] = {}
         self.stats = Stats()
         self._by_worker: dict[str, set[int]] = {}  # worker -> active ticket ids (no empty sets)
         self._inflight: dict[str, int] = {}  # worker -> rollouts in its active tickets (no zeros)
@@ -214,7 +214,7 @@ class Scheduler:
         return sum(1 for w in self.workers.values() if self._eligible(w))
 
     # --- an update ---------------------------------------------------------------------------------
-    def begin(self, update: int, indices, known: dict[int, Row] | None = None) -> None:
+    def begin(self, update: int, indices, known: dict[int, AcceptedRollout] | None = None) -> None:
         """Open update ``update`` with rollouts ``indices`` (older tickets become stale); ``known``:
         rows already at hand (an update replayed after a rollback keeps its honest results)."""
         for ids in self._by_worker.values():
@@ -574,7 +574,7 @@ class Scheduler:
                 else:
                     self._missed(other.worker, now)
         for k, i in enumerate(t.indices):
-            self.done[i] = Row(r.q[k], float(r.phi[k]), r.status[k], r.reason[k],
+            self.done[i] = AcceptedRollout(r.q[k], float(r.phi[k]), r.status[k], r.reason[k],
                                {m: float(v[k]) for m, v in r.metrics.items()}, float(r.start[k]), float(r.end[k]),
                                r.worker)
         self._held[r.worker] = self._held.get(r.worker, 0) + len(t.indices)
@@ -587,6 +587,6 @@ class Scheduler:
                 self._suspects.difference_update(self._by_worker.get(r.worker, ()))
         return None
 
-    def rows(self) -> list[tuple[int, Row]]:
+    def rows(self) -> list[tuple[int, AcceptedRollout]]:
         """Accepted rollouts in batch order (call when :attr:`complete`)."""
         return sorted(self.done.items(), key=lambda kv: self.order[kv[0]])

@@ -11,7 +11,7 @@ share one router without seeing each other's traffic::
     pi2/v1/run/<run>/params                   queryable: explicit θ+ε of rollouts (foreign workers)
 
 Worker capabilities ride in the liveliness key itself (tokens carry no payload). Keys and names come
-from peers: parsing refuses anything malformed with :class:`KeyError_` only, and :func:`printable` is
+from peers: parsing refuses anything malformed with :class:`InvalidName` only, and :func:`printable` is
 how peer-supplied text reaches a log line (escaped, capped).
 """
 
@@ -31,7 +31,7 @@ _CONCURRENCY_RE = re.compile(r"[1-9][0-9]{0,6}")  # ASCII digits only ("²".isdi
 _FORBIDDEN = frozenset("*$#?")  # Zenoh wildcards (*, **, $*) and characters it forbids in key expressions
 
 
-class KeyError_(ValueError):
+class InvalidName(ValueError):
     """A key expression or name that does not follow the protocol."""
 
 
@@ -39,7 +39,7 @@ def check_name(kind: str, name: str) -> str:
     """Run ids, worker ids and task names: 1–64 chars of ``[A-Za-z0-9_.-]``."""
     if not isinstance(name, str) or not NAME_RE.match(name):
         shown = f"'{printable(name, 80)}'" if isinstance(name, str) else type(name).__name__
-        raise KeyError_(f"{kind} {shown} must be 1-64 characters of letters, digits, '_', '.', '-'")
+        raise InvalidName(f"{kind} {shown} must be 1-64 characters of letters, digits, '_', '.', '-'")
     return name
 
 
@@ -95,13 +95,13 @@ class Capabilities:
 def worker_token(caps: Capabilities) -> str:
     check_name("worker id", caps.worker)
     if caps.kind not in KINDS:
-        raise KeyError_(f"kind must be one of {KINDS}, got {caps.kind!r}")
+        raise InvalidName(f"kind must be one of {KINDS}, got {caps.kind!r}")
     if not 1 <= caps.concurrency <= MAX_CONCURRENCY:
-        raise KeyError_(f"concurrency must be in [1, {MAX_CONCURRENCY}], got {caps.concurrency}")
+        raise InvalidName(f"concurrency must be in [1, {MAX_CONCURRENCY}], got {caps.concurrency}")
     if caps.noise not in NOISE_SOURCES:
-        raise KeyError_(f"noise must be one of {NOISE_SOURCES}, got {caps.noise!r}")
+        raise InvalidName(f"noise must be one of {NOISE_SOURCES}, got {caps.noise!r}")
     if not caps.tasks or len(caps.tasks) > MAX_TASKS:
-        raise KeyError_(f"a worker advertises 1..{MAX_TASKS} tasks, got {len(caps.tasks)}")
+        raise InvalidName(f"a worker advertises 1..{MAX_TASKS} tasks, got {len(caps.tasks)}")
     for t in caps.tasks:
         check_name("task", t)
     return (f"{PREFIX}/worker/{caps.worker}/kind={caps.kind}/concurrency={caps.concurrency}"
@@ -116,45 +116,45 @@ def worker_prefix(worker: str) -> str:
 def parse_worker_token(key: str) -> Capabilities:
     """Capabilities from a worker liveliness key; unknown ``k=v`` chunks are ignored (newer workers).
 
-    Raises :class:`KeyError_` (never anything else) for a key that is not a well-formed token: another
+    Raises :class:`InvalidName` (never anything else) for a key that is not a well-formed token: another
     prefix, a wildcard or a character Zenoh forbids (``*``, ``**``, ``$*``, ``#``, ``?``), control
     characters, empty chunks, a chunk that is not ``k=v``, a field given twice, a concurrency that is
     not ASCII digits in [1, MAX_CONCURRENCY], a kind, task or noise source outside the protocol."""
     head = f"{PREFIX}/worker/"
     if not isinstance(key, str) or not key.startswith(head):
-        raise KeyError_(f"not a worker token: {printable(key)}")
+        raise InvalidName(f"not a worker token: {printable(key)}")
     if not _FORBIDDEN.isdisjoint(key):
-        raise KeyError_(f"worker token with a wildcard or a forbidden character: {printable(key)}")
+        raise InvalidName(f"worker token with a wildcard or a forbidden character: {printable(key)}")
     if any(ord(ch) < 0x20 or ord(ch) == 0x7F for ch in key):
-        raise KeyError_(f"worker token with control characters: {printable(key)}")
+        raise InvalidName(f"worker token with control characters: {printable(key)}")
     chunks = key[len(head):].split("/")
     worker = check_name("worker id", chunks[0])
     fields: dict[str, str] = {}
     for c in chunks[1:]:
         k, sep, v = c.partition("=")
         if not sep or not NAME_RE.match(k):
-            raise KeyError_(f"worker token chunk '{printable(c, 60)}' is not k=v")
+            raise InvalidName(f"worker token chunk '{printable(c, 60)}' is not k=v")
         if k in fields:
-            raise KeyError_(f"worker token gives {printable(k, 64)}= twice")
+            raise InvalidName(f"worker token gives {printable(k, 64)}= twice")
         fields[k] = v
     try:
         kind = fields["kind"]
         conc = fields["concurrency"]
         tasks = fields["tasks"]
     except KeyError as e:
-        raise KeyError_(f"worker token lacks {e.args[0]}=") from None
+        raise InvalidName(f"worker token lacks {e.args[0]}=") from None
     if kind not in KINDS:
-        raise KeyError_(f"worker kind '{printable(kind, 20)}' not in {KINDS}")
+        raise InvalidName(f"worker kind '{printable(kind, 20)}' not in {KINDS}")
     if not _CONCURRENCY_RE.fullmatch(conc) or not 1 <= int(conc) <= MAX_CONCURRENCY:
-        raise KeyError_(f"worker concurrency '{printable(conc, 20)}' is not an integer in [1, {MAX_CONCURRENCY}]")
+        raise InvalidName(f"worker concurrency '{printable(conc, 20)}' is not an integer in [1, {MAX_CONCURRENCY}]")
     names = tuple(tasks.split(",")) if tasks else ()
     if not names or len(names) > MAX_TASKS:
-        raise KeyError_(f"worker advertises {len(names)} tasks (need 1..{MAX_TASKS})")
+        raise InvalidName(f"worker advertises {len(names)} tasks (need 1..{MAX_TASKS})")
     for t in names:
         check_name("task", t)
     noise = fields.get("noise", "seed")
     if noise not in NOISE_SOURCES:
-        raise KeyError_(f"worker noise source '{printable(noise, 20)}' not in {NOISE_SOURCES}")
+        raise InvalidName(f"worker noise source '{printable(noise, 20)}' not in {NOISE_SOURCES}")
     return Capabilities(worker, kind, int(conc), names, noise, fields.get("waves") == "1")
 
 

@@ -253,7 +253,7 @@ def run_local(cfg: LearnerConfig, *, workers: int, threads: int = 1, on_learner=
             cfg.zenoh_config = sec.files["learner"]
         learner = prepare(cfg, resume=resume)
         if workers * threads >= (os.cpu_count() or 1):  # the workers fill every core
-            learner.prefetch_at = "first_result"
+            learner.prefetch_on_first_result = True
         if on_learner is not None:
             on_learner(learner)
         if threading.current_thread() is threading.main_thread():

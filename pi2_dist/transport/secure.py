@@ -45,7 +45,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from pi2_dist.protocol.keys import PREFIX, KeyError_, check_name
+from pi2_dist.protocol.keys import PREFIX, InvalidName, check_name
 
 ROLES = ("learner", "worker")
 CN = {"learner": "pi2-learner", "router": "pi2-router"}
@@ -85,9 +85,9 @@ def check_worker_id(worker: str) -> str:
     :data:`MAX_IDENTITY_ID` characters that is also a directory name (not ``.`` or ``..``)."""
     check_name("worker id", worker)
     if worker in (".", ".."):
-        raise KeyError_(f"worker id {worker!r} cannot name a directory of make-certs.sh")
+        raise InvalidName(f"worker id {worker!r} cannot name a directory of make-certs.sh")
     if len(worker) > MAX_IDENTITY_ID:
-        raise KeyError_(f"worker id {worker[:20]!r}... has {len(worker)} characters; one with an identity has at most "
+        raise InvalidName(f"worker id {worker[:20]!r}... has {len(worker)} characters; one with an identity has at most "
                         f"{MAX_IDENTITY_ID} (its certificate name pi2-worker-ID holds 64)")
     return worker
 
@@ -158,7 +158,7 @@ def _unique_workers(workers: Iterable[str]) -> list[str]:
     seen: set[str] = set()
     dup = [w for w in ids if w in seen or seen.add(w)]
     if dup:
-        raise KeyError_(f"worker id {dup[0]!r} is given twice")
+        raise InvalidName(f"worker id {dup[0]!r} is given twice")
     return ids
 
 
@@ -255,7 +255,7 @@ class CertFiles:
         for w in workers:
             try:
                 check_worker_id(w)
-            except KeyError_ as e:
+            except InvalidName as e:
                 raise SecureSetupError(f"{wdir / w} is no worker identity: {e}") from None
         need += [f"workers/{w}/{f}" for w in workers for f in ("ca.pem", "worker.pem", "worker.key", "password")]
         missing = [n for n in need if not (directory / n).is_file()]
@@ -406,7 +406,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
     try:
         print(json.dumps(acl_config(args[1:]), indent=1))
-    except KeyError_ as e:
+    except InvalidName as e:
         print(f"secure: {e}", file=sys.stderr)
         return 2
     return 0

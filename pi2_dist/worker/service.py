@@ -370,5 +370,5 @@ def _names(key: str, worker: str) -> bool:
     malformed one that merely matches the query does not take the id)."""
     try:
         return keys.parse_worker_token(key).worker == worker
-    except keys.KeyError_:
+    except keys.InvalidName:
         return False

@@ -12,7 +12,7 @@ import numpy as np
 
 from pi2_dist.protocol.codec import Result
 from pi2_dist.protocol.keys import Capabilities
-from pi2_dist.learner.scheduler import Row, Stats, Ticket, WorkerState
+from pi2_dist.learner.scheduler import AcceptedRollout, Stats, Ticket, WorkerState
 
 
 class ReferenceScheduler:
@@ -45,7 +45,7 @@ class ReferenceScheduler:
         self.update = -1
         self.order: dict[int, int] = {}  # rollout index -> position in the batch
         self.pending: set[int] = set()
-        self.done: dict[int, Row] = {}
+        self.done: dict[int, AcceptedRollout] = {}
         self.stats = Stats()
 
     # --- membership ----------------------------------------------------------------------------
@@ -230,7 +230,7 @@ class ReferenceScheduler:
                 if t.backup_of == other.ticket:  # the suspect lost again: as good as a missed deadline
                     self._missed(other.worker, now)
         for k, i in enumerate(t.indices):
-            self.done[i] = Row(r.q[k], float(r.phi[k]), r.status[k], r.reason[k],
+            self.done[i] = AcceptedRollout(r.q[k], float(r.phi[k]), r.status[k], r.reason[k],
                                {m: float(v[k]) for m, v in r.metrics.items()}, float(r.start[k]), float(r.end[k]),
                                r.worker)
         if w is not None:
@@ -239,6 +239,6 @@ class ReferenceScheduler:
             w.rollouts += len(t.indices)
         return None
 
-    def rows(self) -> list[tuple[int, Row]]:
+    def rows(self) -> list[tuple[int, AcceptedRollout]]:
         """Accepted rollouts in batch order (call when :attr:`complete`)."""
         return sorted(self.done.items(), key=lambda kv: self.order[kv[0]])
