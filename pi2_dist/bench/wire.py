@@ -13,6 +13,7 @@ the protocol, used by foreign workers that cannot regenerate the noise).
 from __future__ import annotations
 
 import threading
+import time
 from collections import Counter
 
 import numpy as np
@@ -70,10 +71,36 @@ def eps_design(task, *, rollouts: int = 1) -> dict:
             "n_steps": lay.n_steps}
 
 
-def result_bytes(task, *, rollouts: int = 1, metrics: int = 1) -> float:
-    """Encoded size per rollout of a Result of ``rollouts`` rollouts (q is ``(n,N)``: no D, no B)."""
+def _result(task, rollouts: int, metrics: int, job: str = "") -> codec.Result:
+    """A result of ``rollouts`` rollouts shaped as a worker of ``task`` sends it (q is ``(n,N)``)."""
     lay = task.layout
     n = rollouts
-    msg = codec.Result("r" * 24, "e" * 16, 0, "w" * 12, 1, tuple(range(n)), np.zeros((n, lay.n_steps)), np.zeros(n),
-                       ("ok",) * n, ("",) * n, {f"m{i}": np.zeros(n) for i in range(metrics)}, np.zeros(n), np.zeros(n))
-    return len(codec.encode(msg)) / n
+    return codec.Result("r" * 24, "e" * 16, 0, "w" * 12, 1, tuple(range(n)), np.zeros((n, lay.n_steps)), np.zeros(n),
+                        ("ok",) * n, ("",) * n, {f"m{i}": np.zeros(n) for i in range(metrics)}, np.zeros(n),
+                        np.zeros(n), job)
+
+
+def result_bytes(task, *, rollouts: int = 1, metrics: int = 1) -> float:
+    """Encoded size per rollout of a Result of ``rollouts`` rollouts (q is ``(n,N)``: no D, no B)."""
+    return len(codec.encode(_result(task, rollouts, metrics))) / rollouts
+
+
+def decode_us(task, *, rollouts: int = 1, metrics: int = 1, decoder=None, number: int = 2000,
+              repeat: int = 7) -> dict:
+    """Microseconds of CPU (this thread's: a shared machine's other load is not counted) to decode and
+    validate one result message of ``rollouts`` rollouts carrying the job's digest (what the learner's
+    result callback pays before the scheduler): the best of ``repeat`` loops of ``number`` decodes, and
+    their median. ``decoder`` is a codec module with the same ``decode`` and ``Result`` (default: the
+    package's), to compare two codecs on the same bytes."""
+    dec = decoder or codec
+    data = codec.encode(_result(task, rollouts, metrics, codec.digest(b"job")))
+    kind = (dec.Result, dec.Decline)
+    dec.decode(data, kind)
+    loops = []
+    for _ in range(repeat):
+        t = time.thread_time()
+        for _ in range(number):
+            dec.decode(data, kind)
+        loops.append((time.thread_time() - t) / number * 1e6)
+    loops.sort()
+    return {"bytes": len(data), "best_us": round(loops[0], 2), "median_us": round(loops[len(loops) // 2], 2)}
