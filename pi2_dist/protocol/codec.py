@@ -8,6 +8,26 @@ field (types, ranges, shapes, consistency between fields, finiteness) and raises
 counts and logs those reasons (escaped with :func:`~pi2_dist.protocol.keys.printable`: a reason's detail
 may quote a peer). Schemas are written up in ``docs/protocol.md``.
 
+The schema is stated once, on msgspec Structs. Each message class (:class:`Job`, :class:`Result`, ...)
+is a frozen Struct with the fields programs build and read; its wire form is a subclass (``_JobWire``
+...) tagged by ``type``, with the version field ``v``, the wire types of the arrays and optional
+fields, and ``msgspec.Meta`` constraints for ranges, lengths and names. A message is decoded in one
+msgspec pass into its wire form; the wire form's ``__post_init__`` runs the checks a type cannot
+state (array contents and shapes against other fields, repeated indices, start before end ...) and
+turns each array map into a read-only numpy view of the message's own bytes (no copy). A message the
+program builds is never validated: only what arrives is.
+
+Refusal reasons are those of protocol v1's reference decoder, and so is the order in which faults are
+found: the whole message parses as msgpack within fixed limits (``msgpack``: also extension types,
+strings over 1 MiB, lists over :data:`MAX_ROLLOUTS` entries, maps over 1024 entries, keys that are
+neither str nor bin, invalid UTF-8 — anywhere in the message, unknown fields included), it is a map
+(``invalid``), its version is the integer 1 (``version``), its type is known and expected (``type``),
+then the fields are checked in the order of :data:`_ORDER` (``field``, ``shape``, ``dtype``, ``size``,
+``finite``). A message that the one pass refuses (or that carries unknown or repeated keys, which it
+does not read as v1 did) is read again as v1 read it — msgpack-python with those limits, the last of
+repeated keys winning, unknown fields dropped — and its fields are put through the same types and
+checks one at a time in that order, so the first fault named is the one v1 named.
+
 Costs are bounded: every entry of a result's ``q`` and ``phi`` has ``|x| <=`` :data:`MAX_COST`
 (``1e150``) and each rollout's total ``sum(q row) + phi`` (float64, as the learner sums it) is finite,
 else the result is refused with reason ``finite``. Finite values near ``1.8e308`` would overflow in
@@ -22,13 +42,18 @@ from __future__ import annotations
 import hashlib
 import logging
 import math
+import operator
+import sys
 import threading
 from collections import Counter
-from dataclasses import dataclass, fields
-from typing import Any, ClassVar
+from operator import itemgetter
+from typing import Annotated, Any, ClassVar, Literal, Union
 
 import msgpack
+import msgspec
 import numpy as np
+from msgspec import Meta, Raw, Struct
+from msgspec.structs import astuple, force_setattr
 
 from pi2_dist.core.noise import EVAL_INDEX, NOISE_MODES
 from pi2_dist.core.task import STATUSES
@@ -63,9 +88,33 @@ class CodecError(ValueError):
         self.detail = detail
 
 
+# --- field types ----------------------------------------------------------------------------------
+Name = Annotated[str, Meta(pattern=NAME_RE.pattern)]  # 1-64 chars of [A-Za-z0-9_.-]
+Digest = Annotated[str, Meta(pattern=r"^[0-9a-f]{32}\Z")]  # 32 lowercase hex characters
+OptionalDigest = Annotated[str, Meta(pattern=r"^(?:[0-9a-f]{32})?\Z")]  # a digest, or "" (not said)
+Text = Annotated[str, Meta(max_length=MAX_TEXT)]
+Update = Annotated[int, Meta(ge=0, le=MAX_UPDATE)]
+Ticket = Annotated[int, Meta(ge=0, le=MAX_TICKET)]
+Seed = Annotated[int, Meta(ge=0, le=MAX_SEED)]
+Deadline = Annotated[float, Meta(ge=0.0, le=MAX_DEADLINE)]  # (NaN fails both bounds, ±inf one)
+Indices = Annotated[tuple[Annotated[int, Meta(ge=EVAL_INDEX, le=MAX_INDEX)], ...],
+                    Meta(min_length=1, max_length=MAX_ROLLOUTS)]  # unique: checked after decoding
+Status = Literal[STATUSES]
+NoiseMode = Literal[NOISE_MODES]
+
+
+class _Message(Struct, frozen=True):
+    """Base of the messages: frozen Structs, positional construction in field order."""
+
+    @property
+    def __dict__(self) -> dict[str, Any]:
+        """The fields by name (``Job(**{**job.__dict__, "theta": t})`` builds a changed copy, as
+        :func:`msgspec.structs.replace` does)."""
+        return dict(zip(self.__struct_fields__, astuple(self)))
+
+
 # --- messages -------------------------------------------------------------------------------------
-@dataclass(frozen=True)
-class Job:
+class Job(_Message):
     """One update's work, broadcast once per update (and served by the learner's job queryable).
 
     theta ``(D,B)``, sigma ``(D,)``, cov_factor ``(D,B,B)`` or None, explicit ``(m,D,B)`` or None
@@ -73,57 +122,54 @@ class Job:
     """
 
     TYPE: ClassVar[str] = "job"
-    run: str
-    epoch: str
-    update: int
-    task: str
-    algo: str
-    seed: int
+    run: Name
+    epoch: Name
+    update: Update
+    task: Name
+    algo: Name
+    seed: Seed
     theta: np.ndarray
     sigma: np.ndarray
-    noise_mode: str
-    indices: tuple[int, ...]
+    noise_mode: NoiseMode
+    indices: Indices
     final: bool = False
     cov_factor: np.ndarray | None = None
     explicit: np.ndarray | None = None
-    assign: tuple["Wave", ...] = ()  # the first wave of assignments (later ones travel as ``assign`` messages)
+    assign: tuple[Wave, ...] = ()  # the first wave of assignments (later ones travel as ``assign`` messages)
 
 
-def wave_assignments(job: "Job", digest: str, workers) -> list["Assign"]:
+def wave_assignments(job: Job, digest: str, workers) -> list[Assign]:
     """The first-wave entries of ``job`` (whose bytes have ``digest``) for the ``workers`` (a
     container of ids), as the ``assign`` messages they stand for."""
     return [Assign(job.run, job.epoch, job.update, w.worker, w.ticket, w.indices, w.deadline, digest)
             for w in job.assign if w.worker in workers]
 
 
-@dataclass(frozen=True)
-class Wave:
+class Wave(Struct, frozen=True):
     """One assignment carried inside a job (the update's first wave): as an ``assign`` message, its
     ``run, epoch, update`` and ``job`` digest being those of the job that carries it."""
 
-    worker: str
-    ticket: int
-    indices: tuple[int, ...]
-    deadline: float
+    worker: Name
+    ticket: Ticket
+    indices: Indices
+    deadline: Deadline
 
 
-@dataclass(frozen=True)
-class Assign:
+class Assign(_Message):
     """Rollout indices of an update given to one worker under a ticket; ``deadline`` in seconds."""
 
     TYPE: ClassVar[str] = "assign"
-    run: str
-    epoch: str
-    update: int
-    worker: str
-    ticket: int
-    indices: tuple[int, ...]
-    deadline: float
-    job: str  # digest (:func:`digest`) of the job message these rollouts belong to
+    run: Name
+    epoch: Name
+    update: Update
+    worker: Name
+    ticket: Ticket
+    indices: Indices
+    deadline: Deadline
+    job: Digest  # digest (:func:`digest`) of the job message these rollouts belong to
 
 
-@dataclass(frozen=True)
-class Result:
+class Result(_Message):
     """What a worker observed for the rollouts of one ticket, rows in ``indices`` order.
 
     q ``(n,N)`` and phi ``(n,)`` finite with ``|x| <= MAX_COST`` and finite row totals ``q.sum(1) + phi``
@@ -132,57 +178,54 @@ class Result:
     """
 
     TYPE: ClassVar[str] = "result"
-    run: str
-    epoch: str
-    update: int
-    worker: str
-    ticket: int
-    indices: tuple[int, ...]
+    run: Name
+    epoch: Name
+    update: Update
+    worker: Name
+    ticket: Ticket
+    indices: Indices
     q: np.ndarray
     phi: np.ndarray
-    status: tuple[str, ...]
-    reason: tuple[str, ...]
+    status: Annotated[tuple[Status, ...], Meta(max_length=MAX_ROLLOUTS)]
+    reason: Annotated[tuple[Text, ...], Meta(max_length=MAX_ROLLOUTS)]
     metrics: dict[str, np.ndarray]
     start: np.ndarray
     end: np.ndarray
-    job: str = ""  # digest of the job copy the rollouts ran against (optional; empty: not said)
+    job: OptionalDigest = ""  # digest of the job copy the rollouts ran against (optional; empty: not said)
 
 
-@dataclass(frozen=True)
-class Decline:
+class Decline(_Message):
     """A worker refusing a ticket (task not supported, job unavailable, ...)."""
 
     TYPE: ClassVar[str] = "decline"
-    run: str
-    epoch: str
-    update: int
-    worker: str
-    ticket: int
-    reason: str
-    job: str = ""  # digest of the job copy the ticket was read from (optional; empty: not said)
+    run: Name
+    epoch: Name
+    update: Update
+    worker: Name
+    ticket: Ticket
+    reason: Text
+    job: OptionalDigest = ""  # digest of the job copy the ticket was read from (optional; empty: not said)
 
 
-@dataclass(frozen=True)
-class ParamsRequest:
+class ParamsRequest(_Message):
     """Query payload on the ``params`` key: the explicit θ+ε of some rollouts (foreign workers)."""
 
     TYPE: ClassVar[str] = "params_request"
-    run: str
-    epoch: str
-    update: int
-    worker: str
-    indices: tuple[int, ...]
+    run: Name
+    epoch: Name
+    update: Update
+    worker: Name
+    indices: Indices
 
 
-@dataclass(frozen=True)
-class Params:
+class Params(_Message):
     """Reply to :class:`ParamsRequest`: params ``(n,N,D,B)``, θ + ε per rollout and step."""
 
     TYPE: ClassVar[str] = "params"
-    run: str
-    epoch: str
-    update: int
-    indices: tuple[int, ...]
+    run: Name
+    epoch: Name
+    update: Update
+    indices: Indices
     params: np.ndarray
 
 
@@ -191,30 +234,35 @@ Message = Job | Assign | Result | Decline | ParamsRequest | Params
 
 
 # --- encoding -------------------------------------------------------------------------------------
-def _wire(v: Any) -> Any:
-    if isinstance(v, Wave):
-        return {"worker": v.worker, "ticket": int(v.ticket), "indices": [int(i) for i in v.indices],
-                "deadline": float(v.deadline)}
+def _enc_hook(v: Any) -> Any:
+    """What msgpack cannot carry as is: arrays as array maps, numpy scalars as Python numbers."""
     if isinstance(v, np.ndarray):
         a = np.ascontiguousarray(v, dtype=FLOAT)
         return {"dtype": FLOAT, "shape": list(a.shape), "bytes": a.tobytes()}
-    if isinstance(v, tuple):
-        return [_wire(x) for x in v]
-    if isinstance(v, dict):
-        return {k: _wire(x) for k, x in v.items()}
-    if isinstance(v, (np.integer,)):
+    if isinstance(v, np.integer):
         return int(v)
-    if isinstance(v, (np.floating,)):
+    if isinstance(v, np.floating):
         return float(v)
-    return v
+    if isinstance(v, str):  # numpy's str_
+        return str(v)
+    raise TypeError(f"{type(v).__name__} has no wire form")
+
+
+_ENCODER = msgspec.msgpack.Encoder(enc_hook=_enc_hook)
+
+
+def _wave_map(w: Wave) -> dict[str, Any]:
+    return {"worker": w.worker, "ticket": int(w.ticket), "indices": [int(i) for i in w.indices],
+            "deadline": float(w.deadline)}
 
 
 def encode(msg: Message) -> bytes:
-    """msgpack bytes of a message (version and type first)."""
+    """msgpack bytes of a message (version and type first, then the fields in order)."""
     body: dict[str, Any] = {"v": PROTOCOL_VERSION, "type": msg.TYPE}
-    for f in fields(msg):
-        body[f.name] = _wire(getattr(msg, f.name))
-    return msgpack.packb(body, use_bin_type=True)
+    body.update(zip(msg.__struct_fields__, astuple(msg)))
+    if msg.TYPE == "job":
+        body["assign"] = [_wave_map(w) for w in msg.assign]
+    return _ENCODER.encode(body)
 
 
 def digest(data: bytes) -> str:
@@ -223,26 +271,351 @@ def digest(data: bytes) -> str:
     return hashlib.blake2b(data, digest_size=16).hexdigest()
 
 
+# --- the wire forms -------------------------------------------------------------------------------
+class _Array(Struct, frozen=True, forbid_unknown_fields=True):
+    """An array map as it arrives. ``dtype`` and ``shape`` are read as any value and ``bytes`` is kept
+    unread (a zero-copy slice of the message) so that :func:`_array` checks them in protocol v1's
+    order: key set, dtype, shape, size, byte count, contents."""
+
+    dtype: Any
+    shape: Any
+    bytes: Raw
+
+
+class _WaveWire(Wave, frozen=True, forbid_unknown_fields=True):
+    """A first-wave entry as it arrives: exactly its four keys."""
+
+
+_WIRE = dict(frozen=True, tag_field="type", forbid_unknown_fields=True, kw_only=True)
+
+
+def _check_decoded(self) -> None:
+    """``__post_init__`` of the wire forms: the checks of :data:`_STEPS` in order, each array map
+    replaced by its numpy view."""
+    seen: dict[str, Any] = {}
+    for name, pre, post, each in _CHECKED[self.TYPE]:
+        v = getattr(self, name)
+        if pre is not None:
+            pre(v, seen)
+        if each is not None:
+            v = {k: each(k, x, seen) for k, x in v.items()}
+        if post is not None:
+            v = post(v, seen)
+        force_setattr(self, name, v)
+        seen[name] = v
+
+
+class _JobWire(Job, tag="job", **_WIRE):
+    theta: _Array
+    sigma: _Array
+    final: bool  # required on the wire
+    cov_factor: _Array | None = None
+    explicit: _Array | None = None
+    assign: Annotated[tuple[_WaveWire, ...], Meta(max_length=MAX_ROLLOUTS)] | None = None
+    v: Literal[1]
+    __post_init__ = _check_decoded
+
+
+class _AssignWire(Assign, tag="assign", **_WIRE):
+    v: Literal[1]
+    __post_init__ = _check_decoded
+
+
+class _ResultWire(Result, tag="result", **_WIRE):
+    q: _Array
+    phi: _Array
+    metrics: Annotated[dict[Name, _Array], Meta(max_length=MAX_METRICS)]
+    start: _Array
+    end: _Array
+    job: OptionalDigest | None = None  # absent, nil or "": not said
+    v: Literal[1]
+    __post_init__ = _check_decoded
+
+
+class _DeclineWire(Decline, tag="decline", **_WIRE):
+    job: OptionalDigest | None = None
+    v: Literal[1]
+    __post_init__ = _check_decoded
+
+
+class _ParamsRequestWire(ParamsRequest, tag="params_request", **_WIRE):
+    v: Literal[1]
+    __post_init__ = _check_decoded
+
+
+class _ParamsWire(Params, tag="params", **_WIRE):
+    params: _Array
+    v: Literal[1]
+    __post_init__ = _check_decoded
+
+
+_WIRES = {Job: _JobWire, Assign: _AssignWire, Result: _ResultWire, Decline: _DeclineWire,
+          ParamsRequest: _ParamsRequestWire, Params: _ParamsWire}
+_PUBLIC = {w: (m, itemgetter(*(w.__struct_fields__.index(f) for f in m.__struct_fields__)))
+           for m, w in _WIRES.items()}  # wire form -> (message class, its fields out of the wire form's)
+
+
+# --- checks a type cannot state -------------------------------------------------------------------
+def _fail(reason: str, where: str, what: str):
+    raise CodecError(reason, f"{where} {what}")
+
+
+_BIN = msgspec.msgpack.Decoder(memoryview)  # a bin, as a view of the buffer it lies in
+_F64 = np.dtype(FLOAT)
+_SMALL = 8  # arrays up to this many entries are checked in Python (cheaper than numpy's calls)
+_HUGE = sys.float_info.max
+
+
+def _array(a: _Array, where: str, shape: tuple, *, nan_ok: bool = False, bound: float | None = None) -> np.ndarray:
+    """The float64 array of an array map, a read-only view of the message; ``shape`` entries are ints
+    (must match) or (lo, hi) ranges; ``bound``: every entry has ``|x| <= bound``."""
+    if a.dtype != FLOAT:
+        _fail("dtype", where, f"dtype must be {FLOAT!r}, got {a.dtype!r:.20}")
+    shp = a.shape
+    if type(shp) is not list or len(shp) != len(shape):
+        _fail("shape", where, f"must have {len(shape)} non-negative integer dimensions, got {shp!r:.60}")
+    n = 1
+    for s, want in zip(shp, shape):
+        if type(s) is not int or s < 0:
+            _fail("shape", where, f"must have {len(shape)} non-negative integer dimensions, got {shp!r:.60}")
+        if type(want) is tuple:
+            if not want[0] <= s <= want[1]:
+                _fail("shape", where, f"dimension {s} outside [{want[0]}, {want[1]}] (shape {shp})")
+        elif s != want:
+            _fail("shape", where, f"has shape {tuple(shp)}, expected {tuple(w if isinstance(w, int) else '?' for w in shape)}")
+        n *= s
+    if n > MAX_ELEMENTS:
+        _fail("size", where, f"has {n} elements, more than {MAX_ELEMENTS}")
+    try:
+        b = _BIN.decode(a.bytes)
+    except msgspec.DecodeError:
+        b = None
+    if b is None or len(b) != 8 * n:
+        _fail("shape", where, f"carries {len(b) if b is not None else '?'} bytes for shape {tuple(shp)} (need {8 * n})")
+    x = np.frombuffer(b, _F64)  # (positional: numpy parses keywords slowly)
+    if not _finite(x, n, nan_ok, bound):
+        if nan_ok:
+            _fail("finite", where, "has infinite values")
+        if bound is not None and bool(np.isfinite(x).all()):
+            _fail("finite", where, f"has values beyond +-{bound:g}")
+        _fail("finite", where, "has non-finite values")
+    return x if len(shp) == 1 else x.reshape(shp)
+
+
+def _finite(x: np.ndarray, n: int, nan_ok: bool, bound: float | None) -> bool:
+    """Every entry finite (``nan_ok``: or NaN) and, with a ``bound``, ``|x| <= bound``."""
+    if n > _SMALL:
+        if nan_ok:
+            return not np.isinf(x).any()
+        if bound is None:
+            return bool(np.isfinite(x).all())
+        m = float(np.abs(x).max())  # (NaN propagates)
+        return math.isfinite(m) and m <= bound
+    vals = x.tolist()
+    if nan_ok:
+        return not any(map(math.isinf, vals))
+    if bound is None:
+        return all(map(math.isfinite, vals))
+    if not vals:
+        return True
+    if n * bound < _HUGE:  # no sum of entries within the bound overflows: a finite sum rules out NaN and inf
+        total = sum(vals)
+        return total - total == 0.0 and -bound <= min(vals) and max(vals) <= bound
+    return all(map(math.isfinite, vals)) and all(-bound <= v <= bound for v in vals)
+
+
+def _unique(where: str):
+    def check(v: tuple, seen) -> tuple:
+        if len(set(v)) != len(v):
+            _fail("field", where, "has repeated indices")
+        return v
+    return check
+
+
+def _rows(where: str):
+    """A list of one entry per rollout (refused as ``shape`` before its entries are looked at)."""
+    def check(v, seen) -> None:
+        n = len(seen["indices"])
+        if not isinstance(v, (list, tuple)) or len(v) != n:
+            _fail("shape", where, f"must be a list of {n} strings")
+    return check
+
+
+def _not_said(v, seen) -> str:
+    return "" if v is None else v
+
+
+# job
+def _sigma(a, seen):
+    sigma = _array(a, "job.sigma", (seen["theta"].shape[0],))
+    if np.any(sigma < 0):
+        _fail("field", "job.sigma", "must be non-negative")
+    return sigma
+
+
+def _cov_factor(a, seen):
+    D, B = seen["theta"].shape
+    return None if a is None else _array(a, "job.cov_factor", (D, B, B))
+
+
+def _explicit(a, seen):
+    D, B = seen["theta"].shape
+    m = max(seen["indices"]) + 1
+    return None if a is None else _array(a, "job.explicit", ((max(m, 0), MAX_ROLLOUTS), D, B))
+
+
+def _waves(v, seen) -> tuple[Wave, ...]:
+    """The job's first wave (optional, default none): tickets unique, indices a subset of the job's
+    and no rollout in two entries."""
+    if v is None:
+        return ()
+    known, got, tickets, out = set(seen["indices"]), set(), set(), []
+    for k, w in enumerate(v):
+        ids = set(w.indices)
+        if len(ids) != len(w.indices):
+            _fail("field", f"job.assign[{k}].indices", "has repeated indices")
+        if w.ticket in tickets:
+            _fail("field", "job.assign", f"repeats ticket {w.ticket}")
+        if not ids <= known or not ids.isdisjoint(got):
+            _fail("field", "job.assign", f"entry {k}: indices must be rollouts of the job, each in one entry")
+        tickets.add(w.ticket)
+        got |= ids
+        out.append(Wave(*astuple(w)))
+    return tuple(out)
+
+
+# result
+def _q(a, seen):
+    return _array(a, "result.q", (len(seen["indices"]), (1, MAX_STEPS)), bound=MAX_COST)
+
+
+def _phi(a, seen):
+    phi = _array(a, "result.phi", (len(seen["indices"]),), bound=MAX_COST)
+    q = seen["q"]
+    if (q.shape[1] + 1) * MAX_COST >= sys.float_info.max:  # the bound alone does not keep the totals finite
+        with np.errstate(over="ignore", invalid="ignore"):
+            total = q.sum(axis=1) + phi  # each rollout's cost as the learner adds it up
+        if not bool(np.isfinite(total).all()):
+            _fail("finite", "result.q", "has a rollout whose total cost (sum of its row plus phi) is not finite")
+    return phi
+
+
+def _metrics(v, seen) -> None:
+    if not isinstance(v, dict) or len(v) > MAX_METRICS:
+        _fail("field", "result.metrics", f"must be a map of at most {MAX_METRICS} arrays")
+
+
+def _metric(k, a, seen):
+    return _array(a, f"result.metrics.{k}", (len(seen["indices"]),), nan_ok=True)
+
+
+def _start(a, seen):
+    return _array(a, "result.start", (len(seen["indices"]),))
+
+
+def _end(a, seen):
+    end = _array(a, "result.end", (len(seen["indices"]),))
+    if any(map(operator.lt, end.tolist(), seen["start"].tolist())):
+        _fail("field", "result.end", "is before start")
+    return end
+
+
+def _params(a, seen):
+    return _array(a, "params.params", (len(seen["indices"]), (1, MAX_STEPS), (1, MAX_DIM), (1, MAX_DIM)))
+
+
+# Each message's fields in the order protocol v1 checks them (so a message with several faults is
+# refused for the first of them), and per field: ``pre`` (looks at the field as it arrived, before its
+# type is checked: a wrong-length list is a ``shape`` fault whatever its entries), ``each`` (a map field:
+# the check of each value, after its key), ``post`` (the value as decoded → the message's value).
+_ORDER = {
+    "job": ("theta", "sigma", "indices", "cov_factor", "explicit", "run", "epoch", "update", "task", "algo", "seed",
+            "noise_mode", "final", "assign"),
+    "assign": ("run", "epoch", "update", "worker", "ticket", "indices", "deadline", "job"),
+    "result": ("indices", "q", "phi", "metrics", "start", "end", "run", "epoch", "update", "worker", "ticket",
+               "status", "reason", "job"),
+    "decline": ("run", "epoch", "update", "worker", "ticket", "reason", "job"),
+    "params_request": ("run", "epoch", "update", "worker", "indices"),
+    "params": ("indices", "params", "run", "epoch", "update"),
+}
+_STEPS: dict[str, dict[str, tuple]] = {  # field -> (pre, post, each)
+    "job": {"theta": (None, lambda a, seen: _array(a, "job.theta", ((1, MAX_DIM), (1, MAX_DIM))), None),
+            "sigma": (None, _sigma, None), "indices": (None, _unique("job.indices"), None),
+            "cov_factor": (None, _cov_factor, None), "explicit": (None, _explicit, None),
+            "assign": (None, _waves, None)},
+    "assign": {"indices": (None, _unique("assign.indices"), None)},
+    "result": {"indices": (None, _unique("result.indices"), None), "q": (None, _q, None), "phi": (None, _phi, None),
+               "metrics": (_metrics, None, _metric), "start": (None, _start, None), "end": (None, _end, None),
+               "status": (_rows("result.status"), None, None), "reason": (_rows("result.reason"), None, None),
+               "job": (None, _not_said, None)},
+    "decline": {"job": (None, _not_said, None)},
+    "params_request": {"indices": (None, _unique("params_request.indices"), None)},
+    "params": {"indices": (None, _unique("params.indices"), None), "params": (None, _params, None)},
+}
+_CHECKED = {t: tuple((name, *_STEPS[t][name]) for name in order if name in _STEPS[t]) for t, order in _ORDER.items()}
+
+
 # --- decoding -------------------------------------------------------------------------------------
+# One pass: the tagged union of every wire form (a union, so that the tag ``type`` is required).
+_DECODER = msgspec.msgpack.Decoder(Union[tuple(_WIRES.values())])  # noqa: UP007 (a union built at runtime)
+
+
 def decode(data: bytes, expect: tuple[type, ...] | type | None = None) -> Message:
     """Parse and validate one message; raises :class:`CodecError` (never anything else)."""
     try:
-        return _decode(data, expect)
+        if not isinstance(data, (bytes, bytearray, memoryview)):
+            raise CodecError("invalid", f"payload is {type(data).__name__}, not bytes")
+        if len(data) > MAX_MESSAGE_BYTES:
+            raise CodecError("size", f"message of {len(data)} bytes exceeds {MAX_MESSAGE_BYTES}")
+        if type(data) is not bytes:
+            data = bytes(data)  # the arrays are views of it: it must not change under them
+        try:
+            w = _DECODER.decode(data)
+        except Exception:  # (the reason is found below, in protocol v1's order)
+            pass
+        else:
+            cls, fields_of = _PUBLIC[type(w)]
+            if expect is None or cls is expect or (type(expect) is tuple and cls in expect):
+                return cls(*fields_of(astuple(w)))
+        return _decode_v1(data, expect)
     except CodecError:
         raise
     except Exception as e:  # a validator bug must not escape as a crash of a callback
         raise CodecError("invalid", f"{type(e).__name__}: {e}") from None
 
 
-def _decode(data: bytes, expect) -> Message:
-    if not isinstance(data, (bytes, bytearray, memoryview)):
-        raise CodecError("invalid", f"payload is {type(data).__name__}, not bytes")
-    if len(data) > MAX_MESSAGE_BYTES:
-        raise CodecError("size", f"message of {len(data)} bytes exceeds {MAX_MESSAGE_BYTES}")
+_FIELD_DECODERS: dict[tuple[type, str], msgspec.msgpack.Decoder] = {}
+
+
+def _field(wire: type, name: str, v: Any, where: str) -> Any:
+    """One field's value through the wire form's type of that field."""
+    dec = _FIELD_DECODERS.get((wire, name))
+    if dec is None:
+        info = {f.name: f for f in msgspec.structs.fields(wire)}[name]
+        dec = _FIELD_DECODERS[wire, name] = msgspec.msgpack.Decoder(info.type)
+    return _as(dec, v, where)
+
+
+def _as(dec: msgspec.msgpack.Decoder, v: Any, where: str) -> Any:
+    """``v`` (as msgpack-python read it) through a decoder's type, ``field`` if it does not fit."""
     try:
-        d = msgpack.unpackb(bytes(data), raw=False, strict_map_key=True, use_list=True,
-                            max_bin_len=MAX_MESSAGE_BYTES, max_str_len=1 << 20, max_array_len=MAX_ROLLOUTS,
-                            max_map_len=1024, max_ext_len=0)
+        return dec.decode(_ENCODER.encode(v))
+    except (msgspec.DecodeError, msgspec.EncodeError, TypeError) as e:  # (ValidationError is a DecodeError)
+        raise CodecError("field", f"{where}: {e}") from None
+
+
+_METRIC_NAME = msgspec.msgpack.Decoder(Name)
+_ARRAY = msgspec.msgpack.Decoder(_Array)
+_MISSING = object()
+
+
+def _decode_v1(data: bytes, expect) -> Message:
+    """A message the one pass refused, read as protocol v1 reads it, its fields checked one at a time
+    in :data:`_ORDER`: the reason is that of the first fault v1 finds (or, as for a map whose repeated
+    keys end with valid values, the message)."""
+    try:
+        d = msgpack.unpackb(data, raw=False, strict_map_key=True, use_list=True, max_bin_len=MAX_MESSAGE_BYTES,
+                            max_str_len=1 << 20, max_array_len=MAX_ROLLOUTS, max_map_len=1024, max_ext_len=0)
     except Exception as e:
         raise CodecError("msgpack", f"not a msgpack message ({type(e).__name__}: {str(e)[:80]})") from None
     if not isinstance(d, dict):
@@ -258,295 +631,32 @@ def _decode(data: bytes, expect) -> Message:
         exp = expect if isinstance(expect, tuple) else (expect,)
         if cls not in exp:
             raise CodecError("type", f"{t} message where {'/'.join(c.TYPE for c in exp)} was expected")
-    return _PARSERS[cls](_Fields(d, t))
-
-
-class _Fields:
-    """Typed accessors that raise CodecError naming the field."""
-
-    def __init__(self, d: dict, t: str) -> None:
-        self.d, self.t = d, t
-
-    def _get(self, name: str):
-        if name not in self.d:
-            raise CodecError("field", f"{self.t}.{name} is missing")
-        return self.d[name]
-
-    def fail(self, reason: str, name: str, what: str):
-        raise CodecError(reason, f"{self.t}.{name} {what}")
-
-    def name(self, key: str) -> str:
-        v = self._get(key)
-        if not isinstance(v, str) or not NAME_RE.match(v):
-            self.fail("field", key, f"must be 1-64 chars of [A-Za-z0-9_.-], got {v!r:.70}")
-        return v
-
-    def digest(self, key: str) -> str:
-        v = self._get(key)
-        if not isinstance(v, str) or len(v) != 32 or any(c not in "0123456789abcdef" for c in v):
-            self.fail("field", key, f"must be 32 lowercase hex characters, got {v!r:.40}")
-        return v
-
-    def text(self, key: str, v=None) -> str:
-        v = self._get(key) if v is None else v
-        if not isinstance(v, str) or len(v) > MAX_TEXT:
-            self.fail("field", key, f"must be a string of at most {MAX_TEXT} characters")
-        return v
-
-    def int(self, key: str, lo: int, hi: int) -> int:
-        v = self._get(key)
-        if type(v) is not int or not lo <= v <= hi:
-            self.fail("field", key, f"must be an integer in [{lo}, {hi}], got {v!r:.40}")
-        return v
-
-    def bool(self, key: str) -> bool:
-        v = self._get(key)
-        if type(v) is not bool:
-            self.fail("field", key, f"must be a boolean, got {v!r:.40}")
-        return v
-
-    def float(self, key: str, lo: float, hi: float) -> float:
-        v = self._get(key)
-        if type(v) not in (int, float) or not math.isfinite(v) or not lo <= v <= hi:
-            self.fail("field", key, f"must be a finite number in [{lo}, {hi}], got {v!r:.40}")
-        return float(v)
-
-    def choice(self, key: str, options) -> str:
-        v = self._get(key)
-        if not isinstance(v, str) or v not in options:
-            self.fail("field", key, f"must be one of {', '.join(options)}, got {v!r:.40}")
-        return v
-
-    def indices(self, key: str, *, allow_empty: bool = False) -> tuple[int, ...]:
-        v = self._get(key)
-        if not isinstance(v, list) or (not v and not allow_empty) or len(v) > MAX_ROLLOUTS:
-            self.fail("field", key, f"must be a list of 1..{MAX_ROLLOUTS} rollout indices")
-        for i in v:
-            if type(i) is not int or not EVAL_INDEX <= i <= MAX_INDEX:
-                self.fail("field", key, f"entries must be integers in [{EVAL_INDEX}, {MAX_INDEX}], got {i!r:.40}")
-        if len(set(v)) != len(v):
-            self.fail("field", key, "has repeated indices")
-        return tuple(v)
-
-    def strings(self, key: str, n: int, options=None) -> tuple[str, ...]:
-        v = self._get(key)
-        if not isinstance(v, list) or len(v) != n:
-            self.fail("shape", key, f"must be a list of {n} strings")
-        for s in v:
-            if options is not None:
-                if not isinstance(s, str) or s not in options:
-                    self.fail("field", key, f"entries must be one of {', '.join(options)}, got {s!r:.40}")
-            else:
-                self.text(key, s)
-        return tuple(v)
-
-    def array(self, key: str, shape: tuple, *, nan_ok: bool = False, v=None, optional: bool = False,
-              bound: float | None = None):
-        """A float64 array; ``shape`` entries are ints (must match) or (lo, hi) ranges; ``bound``: every
-        (non-NaN) entry has ``|x| <= bound``."""
-        if v is None:
-            if optional and self.d.get(key) is None:
-                return None
-            v = self._get(key)
-        a = _array_fast(v, shape, nan_ok, bound)
-        if a is not None:
-            return a
-        return self._array_checked(key, shape, nan_ok, v, bound)
-
-    def _array_checked(self, key: str, shape: tuple, nan_ok: bool, v, bound: float | None = None):
-        """The reference of :func:`_array_fast` (every check spelled out, each with its message):
-        used for anything the fast path does not accept, so refusals keep their reasons."""
-        if not isinstance(v, dict) or set(v) != {"dtype", "shape", "bytes"}:
-            self.fail("field", key, "must be an array map {dtype, shape, bytes}")
-        if v["dtype"] != FLOAT:
-            self.fail("dtype", key, f"dtype must be {FLOAT!r}, got {v['dtype']!r:.20}")
-        shp = v["shape"]
-        if not isinstance(shp, list) or len(shp) != len(shape) or any(type(s) is not int or s < 0 for s in shp):
-            self.fail("shape", key, f"must have {len(shape)} non-negative integer dimensions, got {shp!r:.60}")
-        for s, want in zip(shp, shape):
-            if isinstance(want, tuple):
-                if not want[0] <= s <= want[1]:
-                    self.fail("shape", key, f"dimension {s} outside [{want[0]}, {want[1]}] (shape {shp})")
-            elif s != want:
-                self.fail("shape", key, f"has shape {tuple(shp)}, expected {tuple(w if isinstance(w, int) else '?' for w in shape)}")
-        n = math.prod(shp)
-        if n > MAX_ELEMENTS:
-            self.fail("size", key, f"has {n} elements, more than {MAX_ELEMENTS}")
-        b = v["bytes"]
-        if not isinstance(b, bytes) or len(b) != 8 * n:
-            self.fail("shape", key, f"carries {len(b) if isinstance(b, bytes) else '?'} bytes for shape {tuple(shp)} (need {8 * n})")
-        a = np.frombuffer(b, dtype=FLOAT).reshape(shp).astype(float)
-        bad = np.isinf(a) if nan_ok else ~np.isfinite(a)
-        if bad.any():
-            self.fail("finite", key, "has non-finite values" if not nan_ok else "has infinite values")
-        if bound is not None and (np.abs(a) > bound).any():
-            self.fail("finite", key, f"has values beyond +-{bound:g}")
-        return a
-
-
-def _array_fast(v, shape: tuple, nan_ok: bool, bound: float | None = None) -> np.ndarray | None:
-    """The well-formed array map as a read-only view of its bytes, or None (then the checked path
-    decides and says why). Accepts exactly what :meth:`_Fields._array_checked` accepts; it only skips
-    the copies and the per-check Python calls (a result's 4-5 arrays were most of its decoding time)."""
-    if type(v) is not dict or len(v) != 3:
-        return None
-    shp, b = v.get("shape"), v.get("bytes")
-    if v.get("dtype") != FLOAT or type(shp) is not list or type(b) is not bytes or len(shp) != len(shape):
-        return None
-    n = 1
-    for s, want in zip(shp, shape):
-        if type(s) is not int or s < 0:
-            return None
-        if type(want) is tuple:
-            if not want[0] <= s <= want[1]:
-                return None
-        elif s != want:
-            return None
-        n *= s
-    if n > MAX_ELEMENTS or len(b) != 8 * n:
-        return None
-    a = np.frombuffer(b, dtype=FLOAT)
-    if bound is not None:  # |x| <= bound also refuses ±inf (and NaN, unless nan_ok lets NaN through)
-        if n <= 8:
-            ok = all(not x > bound and not x < -bound for x in a.tolist()) if nan_ok \
-                else all(-bound <= x <= bound for x in a.tolist())
+    wire = _WIRES[cls]
+    required = {f.name for f in msgspec.structs.fields(wire) if f.required}
+    steps = _STEPS[t]
+    seen: dict[str, Any] = {}
+    for name in _ORDER[t]:
+        where = f"{t}.{name}"
+        v = d.get(name, _MISSING)
+        if v is _MISSING:
+            if name in required:
+                raise CodecError("field", f"{where} is missing")
+            v = None
+        pre, post, each = steps.get(name, (None, None, None))
+        if pre is not None:
+            pre(v, seen)
+        if each is not None:  # a map: each key, then its value
+            out = {}
+            for k, x in v.items():
+                key = _as(_METRIC_NAME, k, f"{where} name {k!r:.40}")
+                out[key] = each(key, _as(_ARRAY, x, f"{where}.{key}"), seen)
+            v = out
         else:
-            ok = not bool((np.abs(a) > bound).any()) if nan_ok else bool((np.abs(a) <= bound).all())
-    elif n <= 8:  # a Python loop beats two numpy calls on a handful of numbers
-        ok = not any(map(math.isinf, a.tolist())) if nan_ok else all(map(math.isfinite, a.tolist()))
-    else:
-        ok = not np.isinf(a).any() if nan_ok else bool(np.isfinite(a).all())
-    if not ok:
-        return None
-    return a if len(shp) == 1 else a.reshape(shp)
-
-
-def _job(f: _Fields) -> Job:
-    theta = f.array("theta", ((1, MAX_DIM), (1, MAX_DIM)))
-    D, B = theta.shape
-    sigma = f.array("sigma", (D,))
-    if np.any(sigma < 0):
-        f.fail("field", "sigma", "must be non-negative")
-    indices = f.indices("indices")
-    cov = f.array("cov_factor", (D, B, B), optional=True)
-    m = max(indices) + 1
-    explicit = f.array("explicit", ((max(m, 0), MAX_ROLLOUTS), D, B), optional=True)
-    return Job(run=f.name("run"), epoch=f.name("epoch"), update=f.int("update", 0, MAX_UPDATE), task=f.name("task"),
-               algo=f.name("algo"), seed=f.int("seed", 0, MAX_SEED), theta=theta, sigma=sigma,
-               noise_mode=f.choice("noise_mode", NOISE_MODES), indices=indices, final=f.bool("final"),
-               cov_factor=cov, explicit=explicit, assign=_waves(f, indices))
-
-
-def _waves(f: _Fields, indices: tuple[int, ...]) -> tuple[Wave, ...]:
-    """The job's first wave (optional field, default none): each entry a map {worker, ticket, indices,
-    deadline}; tickets unique, indices a subset of the job's and no rollout in two entries."""
-    v = f.d.get("assign")
-    if v is None:
-        return ()
-    if not isinstance(v, list) or len(v) > MAX_ROLLOUTS:
-        f.fail("field", "assign", f"must be a list of at most {MAX_ROLLOUTS} assignments")
-    known, seen, tickets, out = set(indices), set(), set(), []
-    fast = _waves_fast(v, known)
-    if fast is not None:
-        return fast
-    for k, e in enumerate(v):
-        if not isinstance(e, dict) or set(e) != {"worker", "ticket", "indices", "deadline"}:
-            f.fail("field", "assign", f"entry {k} must be a map {{worker, ticket, indices, deadline}}")
-        g = _Fields(e, f"{f.t}.assign[{k}]")
-        w = Wave(worker=g.name("worker"), ticket=g.int("ticket", 0, MAX_TICKET), indices=g.indices("indices"),
-                 deadline=g.float("deadline", 0.0, MAX_DEADLINE))
-        if w.ticket in tickets:
-            f.fail("field", "assign", f"repeats ticket {w.ticket}")
-        if not known.issuperset(w.indices) or seen.intersection(w.indices):
-            f.fail("field", "assign", f"entry {k}: indices must be rollouts of the job, each in one entry")
-        tickets.add(w.ticket)
-        seen.update(w.indices)
-        out.append(w)
-    return tuple(out)
-
-
-def _waves_fast(v: list, known: set) -> tuple[Wave, ...] | None:
-    """The well-formed first wave without per-field accessor calls, or None (then :func:`_waves`
-    checks every entry and says what is wrong). Accepts exactly what the checked loop accepts."""
-    out, seen, tickets = [], set(), set()
-    match = NAME_RE.match
-    for e in v:
-        if type(e) is not dict or len(e) != 4:
-            return None
-        w, t, idx, dl = e.get("worker"), e.get("ticket"), e.get("indices"), e.get("deadline")
-        if (type(w) is not str or not match(w) or type(t) is not int or not 0 <= t <= MAX_TICKET
-                or type(idx) is not list or not idx or len(idx) > MAX_ROLLOUTS
-                or type(dl) not in (int, float) or not math.isfinite(dl) or not 0.0 <= dl <= MAX_DEADLINE or t in tickets):
-            return None
-        if any(type(i) is not int for i in idx):
-            return None
-        ids = set(idx)
-        if len(ids) != len(idx) or not ids <= known or not ids.isdisjoint(seen):
-            return None  # (the job's own indices are checked: ints in range, unique)
-        tickets.add(t)
-        seen |= ids
-        out.append(Wave(w, t, tuple(idx), float(dl)))
-    return tuple(out)
-
-
-def _assign(f: _Fields) -> Assign:
-    return Assign(run=f.name("run"), epoch=f.name("epoch"), update=f.int("update", 0, MAX_UPDATE),
-                  worker=f.name("worker"), ticket=f.int("ticket", 0, MAX_TICKET), indices=f.indices("indices"),
-                  deadline=f.float("deadline", 0.0, MAX_DEADLINE), job=f.digest("job"))
-
-
-def _result(f: _Fields) -> Result:
-    indices = f.indices("indices")
-    n = len(indices)
-    q = f.array("q", (n, (1, MAX_STEPS)), bound=MAX_COST)
-    phi = f.array("phi", (n,), bound=MAX_COST)
-    with np.errstate(over="ignore", invalid="ignore"):
-        total = q.sum(axis=1) + phi  # each rollout's cost as the learner adds it up (cannot overflow under MAX_COST)
-    if not bool(np.isfinite(total).all()):
-        f.fail("finite", "q", "has a rollout whose total cost (sum of its row plus phi) is not finite")
-    mets = f._get("metrics")
-    if not isinstance(mets, dict) or len(mets) > MAX_METRICS:
-        f.fail("field", "metrics", f"must be a map of at most {MAX_METRICS} arrays")
-    metrics = {}
-    for k, v in mets.items():
-        if not isinstance(k, str) or not NAME_RE.match(k):
-            f.fail("field", "metrics", f"name {k!r:.40} must be 1-64 chars of [A-Za-z0-9_.-]")
-        metrics[k] = f.array(f"metrics.{k}", (n,), nan_ok=True, v=v)
-    start, end = f.array("start", (n,)), f.array("end", (n,))
-    if any(e < s for s, e in zip(start.tolist(), end.tolist())):
-        f.fail("field", "end", "is before start")
-    return Result(run=f.name("run"), epoch=f.name("epoch"), update=f.int("update", 0, MAX_UPDATE),
-                  worker=f.name("worker"), ticket=f.int("ticket", 0, MAX_TICKET), indices=indices, q=q,
-                  phi=phi, status=f.strings("status", n, STATUSES), reason=f.strings("reason", n),
-                  metrics=metrics, start=start, end=end, job=_optional_digest(f))
-
-
-def _decline(f: _Fields) -> Decline:
-    return Decline(run=f.name("run"), epoch=f.name("epoch"), update=f.int("update", 0, MAX_UPDATE),
-                   worker=f.name("worker"), ticket=f.int("ticket", 0, MAX_TICKET), reason=f.text("reason"),
-                   job=_optional_digest(f))
-
-
-def _optional_digest(f: _Fields) -> str:
-    """The optional ``job`` digest of a result or decline: absent, nil or "" mean not said."""
-    v = f.d.get("job")
-    return "" if v is None or v == "" else f.digest("job")
-
-
-def _params_request(f: _Fields) -> ParamsRequest:
-    return ParamsRequest(run=f.name("run"), epoch=f.name("epoch"), update=f.int("update", 0, MAX_UPDATE),
-                         worker=f.name("worker"), indices=f.indices("indices"))
-
-
-def _params(f: _Fields) -> Params:
-    indices = f.indices("indices")
-    p = f.array("params", (len(indices), (1, MAX_STEPS), (1, MAX_DIM), (1, MAX_DIM)))
-    return Params(run=f.name("run"), epoch=f.name("epoch"), update=f.int("update", 0, MAX_UPDATE),
-                  indices=indices, params=p)
-
-
-_PARSERS = {Job: _job, Assign: _assign, Result: _result, Decline: _decline, ParamsRequest: _params_request,
-            Params: _params}
+            v = _field(wire, name, v, where)
+        if post is not None:
+            v = post(v, seen)
+        seen[name] = v
+    return cls(*(seen[name] for name in cls.__struct_fields__))
 
 
 # --- counting refusals ----------------------------------------------------------------------------
