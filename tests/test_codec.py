@@ -232,11 +232,11 @@ def _mutate(draw, d: dict) -> None:
             a["shape"] = draw(st.lists(st.integers(-1, 7) | JUNK, max_size=4))
         elif op == "dtype":
             a["dtype"] = draw(st.sampled_from(["<f4", ">f8", "f8", "<i8", b"<f8"]) | JUNK)
-        elif op == "nbytes" and isinstance(a["bytes"], bytes):
+        elif op == "nbytes" and isinstance(a.get("bytes"), bytes):
             a["bytes"] = a["bytes"][: draw(st.integers(0, max(len(a["bytes"]) - 1, 0)))] + draw(st.binary(max_size=9))
-        elif op == "oversized" and isinstance(a["shape"], list):
+        elif op == "oversized" and isinstance(a.get("shape"), list):
             a["shape"] = [draw(st.integers(1 << 10, 1 << 22))] * max(1, len(a["shape"]))
-        elif isinstance(a["bytes"], bytes) and len(a["bytes"]) >= 8 and len(a["bytes"]) % 8 == 0:
+        elif isinstance(a.get("bytes"), bytes) and len(a["bytes"]) >= 8 and len(a["bytes"]) % 8 == 0:
             v = np.frombuffer(a["bytes"], "<f8").copy()
             v[draw(st.integers(0, v.size - 1))] = -1.0 if op == "negative" else draw(BAD_FLOATS)
             a["bytes"] = v.tobytes()
