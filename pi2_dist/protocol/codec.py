@@ -299,9 +299,10 @@ def _check_decoded(self) -> None:
             pre(v, seen)
         if each is not None:
             v = {k: each(k, x, seen) for k, x in v.items()}
+            force_setattr(self, name, v)
         if post is not None:
             v = post(v, seen)
-        force_setattr(self, name, v)
+            force_setattr(self, name, v)
         seen[name] = v
 
 
@@ -366,7 +367,7 @@ _SMALL = 8  # arrays up to this many entries are checked in Python (cheaper than
 _HUGE = sys.float_info.max
 
 
-def _array(a: _Array, where: str, shape: tuple, *, nan_ok: bool = False, bound: float | None = None) -> np.ndarray:
+def _array(a: _Array, where: str, shape: tuple, nan_ok: bool = False, bound: float | None = None) -> np.ndarray:
     """The float64 array of an array map, a read-only view of the message; ``shape`` entries are ints
     (must match) or (lo, hi) ranges; ``bound``: every entry has ``|x| <= bound``."""
     if a.dtype != FLOAT:
@@ -414,14 +415,9 @@ def _finite(x: np.ndarray, n: int, nan_ok: bool, bound: float | None) -> bool:
     vals = x.tolist()
     if nan_ok:
         return not any(map(math.isinf, vals))
-    if bound is None:
-        return all(map(math.isfinite, vals))
-    if not vals:
-        return True
-    if n * bound < _HUGE:  # no sum of entries within the bound overflows: a finite sum rules out NaN and inf
-        total = sum(vals)
-        return total - total == 0.0 and -bound <= min(vals) and max(vals) <= bound
-    return all(map(math.isfinite, vals)) and all(-bound <= v <= bound for v in vals)
+    if not all(map(math.isfinite, vals)):
+        return False
+    return bound is None or not vals or (-bound <= min(vals) and max(vals) <= bound)  # (no NaN left to skip)
 
 
 def _unique(where: str):
@@ -486,13 +482,13 @@ def _waves(v, seen) -> tuple[Wave, ...]:
 
 # result
 def _q(a, seen):
-    return _array(a, "result.q", (len(seen["indices"]), (1, MAX_STEPS)), bound=MAX_COST)
+    return _array(a, "result.q", (len(seen["indices"]), (1, MAX_STEPS)), False, MAX_COST)
 
 
 def _phi(a, seen):
-    phi = _array(a, "result.phi", (len(seen["indices"]),), bound=MAX_COST)
+    phi = _array(a, "result.phi", (len(seen["indices"]),), False, MAX_COST)
     q = seen["q"]
-    if (q.shape[1] + 1) * MAX_COST >= sys.float_info.max:  # the bound alone does not keep the totals finite
+    if (q.shape[1] + 1) * MAX_COST >= _HUGE:  # the bound alone does not keep the totals finite
         with np.errstate(over="ignore", invalid="ignore"):
             total = q.sum(axis=1) + phi  # each rollout's cost as the learner adds it up
         if not bool(np.isfinite(total).all()):
@@ -506,7 +502,7 @@ def _metrics(v, seen) -> None:
 
 
 def _metric(k, a, seen):
-    return _array(a, f"result.metrics.{k}", (len(seen["indices"]),), nan_ok=True)
+    return _array(a, f"result.metrics.{k}", (len(seen["indices"]),), True)
 
 
 def _start(a, seen):
