@@ -43,6 +43,7 @@ import hashlib
 import logging
 import math
 import operator
+import struct
 import sys
 import threading
 from collections import Counter
@@ -363,7 +364,7 @@ def _fail(reason: str, where: str, what: str):
 
 _BIN = msgspec.msgpack.Decoder(memoryview)  # a bin, as a view of the buffer it lies in
 _F64 = np.dtype(FLOAT)
-_SMALL = 8  # arrays up to this many entries are checked in Python (cheaper than numpy's calls)
+_SMALL = 256  # arrays up to this many entries are checked without numpy (see _finite)
 _HUGE = sys.float_info.max
 
 
@@ -393,26 +394,28 @@ def _array(a: _Array, where: str, shape: tuple, nan_ok: bool = False, bound: flo
         b = None
     if b is None or len(b) != 8 * n:
         _fail("shape", where, f"carries {len(b) if b is not None else '?'} bytes for shape {tuple(shp)} (need {8 * n})")
-    x = np.frombuffer(b, _F64)  # (positional: numpy parses keywords slowly)
-    if not _finite(x, n, nan_ok, bound):
+    if not _finite(b, n, nan_ok, bound):
         if nan_ok:
             _fail("finite", where, "has infinite values")
-        if bound is not None and bool(np.isfinite(x).all()):
+        if bound is not None and bool(np.isfinite(np.frombuffer(b, _F64)).all()):
             _fail("finite", where, f"has values beyond +-{bound:g}")
         _fail("finite", where, "has non-finite values")
-    return x if len(shp) == 1 else x.reshape(shp)
+    return np.ndarray(shp, _F64, b)  # (positional: numpy parses keywords slowly)
 
 
-def _finite(x: np.ndarray, n: int, nan_ok: bool, bound: float | None) -> bool:
-    """Every entry finite (``nan_ok``: or NaN) and, with a ``bound``, ``|x| <= bound``."""
+def _finite(b: memoryview, n: int, nan_ok: bool, bound: float | None) -> bool:
+    """Every entry of the float64 bytes ``b`` finite (``nan_ok``: or NaN) and, with a ``bound``,
+    ``|x| <= bound``. Up to :data:`_SMALL` entries are checked with Python's builtins: fewer calls than
+    numpy's, and much cheaper when the caches are cold, as they are when a message arrives."""
     if n > _SMALL:
+        x = np.frombuffer(b, _F64)
         if nan_ok:
             return not np.isinf(x).any()
         if bound is None:
             return bool(np.isfinite(x).all())
         m = float(np.abs(x).max())  # (NaN propagates)
         return math.isfinite(m) and m <= bound
-    vals = x.tolist()
+    vals = struct.unpack_from(f"<{n}d", b)
     if nan_ok:
         return not any(map(math.isinf, vals))
     if not all(map(math.isfinite, vals)):
