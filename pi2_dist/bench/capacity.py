@@ -7,7 +7,9 @@ and sends one result per update (the eval rollout makes one ticket of two). Meas
 - ``update_ms``: job broadcast → last result → new θ, against the ideal ``rollout_s`` (the fake
   duration) — the difference is what messaging and the learner add;
 - the learner's CPU per result message: the Zenoh callback (``decode_us``: the codec's decoding and
-  validation, ``codec_us`` of it, plus the callback's own checks and queueing), scheduler
+  validation plus the callback's own checks and queueing; ``codec_us``, the codec's part, is the
+  wall time of ``codec.decode`` in the callback — a cheap clock: reading the thread's CPU time costs
+  1.5 µs a call on a VM, which a region of tens of µs would feel), scheduler
   bookkeeping on the learner thread, the ticket (its share of encoding the job that carries the
   first wave, or an ``assign`` put for later tickets); and the ``tell`` (noise + PI² update);
 - ``absorb_per_s``: result messages per second of the learner's CPU spent on them (its capacity if
@@ -39,7 +41,7 @@ class _Probe:
 
     def __init__(self, learner) -> None:
         self.decode_cpu: list[float] = []
-        self.codec_cpu: list[float] = []
+        self.codec_wall: list[float] = []
         self.accept_cpu: list[float] = []
         self.assign_cpu: list[float] = []
         self._in_broadcast = False
@@ -87,11 +89,11 @@ class _Probe:
         self._decode = decode = dist.codec.decode
 
         def timed_decode(data, expect=None):  # the codec's share of the callback (the learner calls codec.decode)
-            c = time.thread_time()
+            t = time.perf_counter()
             try:
                 return decode(data, expect)
             finally:
-                self.codec_cpu.append(time.thread_time() - c)
+                self.codec_wall.append(time.perf_counter() - t)
 
         dist.codec.decode = timed_decode
 
@@ -167,7 +169,7 @@ def run_capacity(cfg: BenchConfig, n_workers: int, *, updates: int | None = None
         "rollouts_per_result": per_worker, "fake_rollout_ms": 1e3 * cfg.fake_rollout_s,
         "update_ms": round(1e3 * _med(upd), 3), "update_ms_p90": round(1e3 * sorted(upd)[int(0.9 * len(upd))], 3) if upd else None,
         "overhead_ms": round(1e3 * (_med(upd) - cfg.fake_rollout_s * (-(-(K + 1) // n_workers))), 3),
-        "decode_us": round(1e6 * _med(probe.decode_cpu), 2), "codec_us": round(1e6 * _med(probe.codec_cpu), 2),
+        "decode_us": round(1e6 * _med(probe.decode_cpu), 2), "codec_us": round(1e6 * _med(probe.codec_wall), 2),
         "accept_us": round(1e6 * _med(probe.accept_cpu), 2),
         "assign_put_us": round(1e6 * _med(probe.assign_cpu), 2), "tell_ms": round(1e3 * tell, 3),
         "cpu_per_result_us": round(1e6 * (per_msg / per_worker + tell / (K + 1)), 2),
