@@ -58,7 +58,8 @@ def canon(v):
         return ("array", v.dtype.str, v.shape, v.tobytes())
     if hasattr(v, "__struct_fields__") or dataclasses.is_dataclass(v):
         names = getattr(v, "__struct_fields__", None) or tuple(f.name for f in dataclasses.fields(v))
-        return (type(v).__name__, tuple((k, canon(getattr(v, k))) for k in names))
+        kind = {"Wave": "WaveTicket"}.get(type(v).__name__, type(v).__name__)  # (the v1 oracle's name)
+        return (kind, tuple((k, canon(getattr(v, k))) for k in names))
     if isinstance(v, tuple):
         return ("tuple", tuple(canon(x) for x in v))
     if isinstance(v, dict):
@@ -145,7 +146,8 @@ def message_fields(draw, t: str) -> dict:
 def build(mod, t: str, fields: dict):
     f = dict(fields)
     if t == "job":
-        f["assign"] = tuple(mod.Wave(*w) for w in f["assign"])
+        ticket = getattr(mod, "WaveTicket", None) or mod.Wave  # (the v1 oracle's name for it)
+        f["assign"] = tuple(ticket(*w) for w in f["assign"])
     return mod.MESSAGES[t](**f)
 
 
@@ -478,10 +480,10 @@ def test_worker_tokens_round_trip_and_validate():
     for bad in ("pi2/v1/worker/w/kind=tank/concurrency=1/tasks=a", "pi2/v1/worker/w/kind=sim/concurrency=0/tasks=a",
                 "pi2/v1/worker/w/kind=sim/concurrency=1", "pi2/v1/worker/w/kind=sim/concurrency=1/tasks=",
                 "pi2/v1/other/w", "pi2/v1/worker/w/junk"):
-        with pytest.raises(keys.KeyError_):
+        with pytest.raises(keys.InvalidName):
             keys.parse_worker_token(bad)
     assert keys.run_of(keys.result("run-1", "w0")) == "run-1"
-    with pytest.raises(keys.KeyError_):
+    with pytest.raises(keys.InvalidName):
         keys.job("a/b")
 
 
@@ -539,9 +541,9 @@ def test_first_waves_get_v1s_outcome(entries):
 
 
 def test_jobs_carry_their_first_wave_of_assignments():
-    waves = (codec.Wave("w0", 1, (-1, 0), 5.0), codec.Wave("w1", 2, (1, 2), 5.0))
+    waves = (codec.WaveTicket("w0", 1, (-1, 0), 5.0), codec.WaveTicket("w1", 2, (1, 2), 5.0))
     j = decode(encode(job(assign=waves)))
-    assert j.assign == waves and all(type(w) is codec.Wave for w in j.assign)
+    assert j.assign == waves and all(type(w) is codec.WaveTicket for w in j.assign)
     assert decode(encode(job())).assign == ()  # optional: a job without a wave (or from an older learner)
     for bad, why in [([{"worker": "w0", "ticket": 1, "indices": [7], "deadline": 5.0}], "not in the job"),
                      ([{"worker": "w0", "ticket": 1, "indices": [0], "deadline": 5.0},

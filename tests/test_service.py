@@ -682,7 +682,7 @@ def test_a_worker_runs_its_first_wave_once_even_if_it_fetched_the_job_first():
     from pi2_dist.worker.service import Worker, WorkerConfig
 
     job = codec.Job("r1", "e1", 3, KIN, "pi2", 7, np.zeros((2, 10)), np.ones(2), "rollout", (-1, 0, 1), False,
-                    None, None, (codec.Wave("me", 5, (-1, 0), 5.0), codec.Wave("other", 6, (1,), 5.0)))
+                    None, None, (codec.WaveTicket("me", 5, (-1, 0), 5.0), codec.WaveTicket("other", 6, (1,), 5.0)))
     data = codec.encode(job)
 
     class Sample:

@@ -123,7 +123,7 @@ def test_a_full_assignment_queue_drops_and_counts_without_blocking_the_callback(
 def test_a_jobs_first_wave_cannot_overflow_the_queue_either():
     w = _worker()
     n = ASSIGN_QUEUE_MAX + 5
-    waves = tuple(codec.Wave(ME, t, (t,), 5.0) for t in range(n))
+    waves = tuple(codec.WaveTicket(ME, t, (t,), 5.0) for t in range(n))
     data = codec.encode(_job(indices=tuple(range(-1, n)), assign=waves))
     w._on_job(_Sample(keys.job("r1"), data))
     assert w.assignments.qsize() == ASSIGN_QUEUE_MAX and w.rejects.snapshot() == {"queue_full": 5}

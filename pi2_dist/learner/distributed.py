@@ -294,7 +294,7 @@ class DistributedLearner:
 
     def _job(self, b, wave, now: float) -> codec.Job:
         """The update's job, carrying its first wave of assignments (the tickets issued at its start)."""
-        first = tuple(codec.Wave(t.worker, t.ticket, t.indices, _seconds_left(t, now)) for t in wave)
+        first = tuple(codec.WaveTicket(t.worker, t.ticket, t.indices, _seconds_left(t, now)) for t in wave)
         return codec.Job(self.run_id, self.epoch, b.update, self.task.name, self.cfg.algo, b.run_seed,
                          np.asarray(b.theta, float), np.asarray(b.sigma, float), b.noise_mode, tuple(b.indices),
                          bool(b.final), b.cov_factor, b.explicit, first)

@@ -136,7 +136,7 @@ class Job(_Message):
     final: bool = False
     cov_factor: np.ndarray | None = None
     explicit: np.ndarray | None = None
-    assign: tuple[Wave, ...] = ()  # the first wave of assignments (later ones travel as ``assign`` messages)
+    assign: tuple[WaveTicket, ...] = ()  # the first wave of assignments (later ones travel as ``assign`` messages)
 
 
 def wave_assignments(job: Job, digest: str, workers) -> list[Assign]:
@@ -146,7 +146,7 @@ def wave_assignments(job: Job, digest: str, workers) -> list[Assign]:
             for w in job.assign if w.worker in workers]
 
 
-class Wave(Struct, frozen=True):
+class WaveTicket(Struct, frozen=True):
     """One assignment carried inside a job (the update's first wave): as an ``assign`` message, its
     ``run, epoch, update`` and ``job`` digest being those of the job that carries it."""
 
@@ -252,7 +252,7 @@ def _enc_hook(v: Any) -> Any:
 _ENCODER = msgspec.msgpack.Encoder(enc_hook=_enc_hook)
 
 
-def _wave_map(w: Wave) -> dict[str, Any]:
+def _wave_map(w: WaveTicket) -> dict[str, Any]:
     return {"worker": w.worker, "ticket": int(w.ticket), "indices": [int(i) for i in w.indices],
             "deadline": float(w.deadline)}
 
@@ -283,7 +283,7 @@ class _Array(Struct, frozen=True, forbid_unknown_fields=True):
     bytes: Raw
 
 
-class _WaveWire(Wave, frozen=True, forbid_unknown_fields=True):
+class _WaveTicketWire(WaveTicket, frozen=True, forbid_unknown_fields=True):
     """A first-wave entry as it arrives: exactly its four keys."""
 
 
@@ -313,7 +313,7 @@ class _JobWire(Job, tag="job", **_WIRE):
     final: bool  # required on the wire
     cov_factor: _Array | None = None
     explicit: _Array | None = None
-    assign: Annotated[tuple[_WaveWire, ...], Meta(max_length=MAX_ROLLOUTS)] | None = None
+    assign: Annotated[tuple[_WaveTicketWire, ...], Meta(max_length=MAX_ROLLOUTS)] | None = None
     v: Literal[1]
     __post_init__ = _check_decoded
 
@@ -463,7 +463,7 @@ def _explicit(a, seen):
     return None if a is None else _array(a, "job.explicit", ((max(m, 0), MAX_ROLLOUTS), D, B))
 
 
-def _waves(v, seen) -> tuple[Wave, ...]:
+def _waves(v, seen) -> tuple[WaveTicket, ...]:
     """The job's first wave (optional, default none): tickets unique, indices a subset of the job's
     and no rollout in two entries."""
     if v is None:
@@ -479,7 +479,7 @@ def _waves(v, seen) -> tuple[Wave, ...]:
             _fail("field", "job.assign", f"entry {k}: indices must be rollouts of the job, each in one entry")
         tickets.add(w.ticket)
         got |= ids
-        out.append(Wave(*astuple(w)))
+        out.append(WaveTicket(*astuple(w)))
     return tuple(out)
 
 
