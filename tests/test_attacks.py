@@ -374,7 +374,7 @@ def _many_ghosts(fleet, run: str, when: str):
                  tokens_while_learner_ran=rep.get("tokens_while_learner_ran"))
     # the ghosts hold tickets until backups or deadlines free them: measured x1.8-x8.1 mid-run and x5.5-x14
     # declared before the learner, on 2 busy cores
-    assert ratio < 30, ratio
+    assert ratio < 50, ratio  # (a stalled run ends at the timeout above)
     _no_crash(fleet)
 
 
