@@ -344,6 +344,10 @@ def test_v1s_quirks_are_kept():
     assert same_as_v1(bytes(dup)) == ("refused", "field")
     first_bad = b"\xde\x00\x11" + pack("run") + pack("a/b") + body[3:]  # a bad "run", then the good one
     assert same_as_v1(first_bad)[0] == "ok"
+    # an unknown field nested 1023 lists deep is parsed and ignored; one level deeper is past the parser's limit
+    for depth, want in ((1023, ("ok",)), (1024, ("refused", "msgpack"))):
+        got = same_as_v1(body[:2] + bytes([body[2] + 1]) + body[3:] + pack("zz") + b"\x91" * depth + b"\x01")
+        assert got[: len(want)] == want
 
 
 def test_decoded_arrays_are_read_only_views_of_the_message():
