@@ -344,6 +344,31 @@ def test_v1s_quirks_are_kept():
     assert same_as_v1(bytes(dup)) == ("refused", "field")
     first_bad = b"\xde\x00\x11" + pack("run") + pack("a/b") + body[3:]  # a bad "run", then the good one
     assert same_as_v1(first_bad)[0] == "ok"
+    # msgpack-python refused maps of more than 1024 entries, repeated keys or not: at the top, in an array
+    # map, in a first-wave entry
+    def map16(pairs):  # (a map16 keeps repeated keys: packing a dict would not)
+        return b"\xde" + len(pairs).to_bytes(2, "big") + b"".join(k + v for k, v in pairs)
+
+    def pairs(d):
+        return [(pack(k), v if isinstance(v, bytes) and k in ("q", "assign") else pack(v)) for k, v in d.items()]
+
+    for extra, want in ((1008, ("ok",)), (1009, ("refused", "msgpack"))):  # 16 fields + extra repeats of run
+        got = same_as_v1(map16(pairs(wire(result())) + [(pack("run"), pack("r1"))] * extra))
+        assert got[: len(want)] == want
+    for dtypes, want in ((1022, ("ok",)), (1023, ("refused", "msgpack"))):  # + shape and bytes
+        d = wire(result())
+        q = d["q"]
+        d["q"] = map16([(pack("dtype"), pack("<f8"))] * dtypes + [(pack("shape"), pack(q["shape"])),
+                                                               (pack("bytes"), pack(q["bytes"]))])
+        got = same_as_v1(map16(pairs(d)))
+        assert got[: len(want)] == want
+    for workers, want in ((1021, ("ok",)), (1022, ("refused", "msgpack"))):  # + ticket, indices, deadline
+        d = wire(job(indices=(0,), assign=(codec.Wave("w0", 1, (0,), 5.0),)))
+        w = d["assign"][0]
+        d["assign"] = b"\x91" + map16([(pack("worker"), pack("w0"))] * workers
+                                      + [(pack(k), pack(w[k])) for k in ("ticket", "indices", "deadline")])
+        got = same_as_v1(map16(pairs(d)))
+        assert got[: len(want)] == want
     # an unknown field nested 1023 lists deep is parsed and ignored; one level deeper is past the parser's limit
     for depth, want in ((1023, ("ok",)), (1024, ("refused", "msgpack"))):
         got = same_as_v1(body[:2] + bytes([body[2] + 1]) + body[3:] + pack("zz") + b"\x91" * depth + b"\x01")

@@ -273,18 +273,11 @@ def digest(data: bytes) -> str:
 
 
 # --- the wire forms -------------------------------------------------------------------------------
-class _Array(Struct, frozen=True, forbid_unknown_fields=True):
-    """An array map as it arrives. ``dtype`` and ``shape`` are read as any value and ``bytes`` is kept
-    unread (a zero-copy slice of the message) so that :func:`_array` checks them in protocol v1's
-    order: key set, dtype, shape, size, byte count, contents."""
-
-    dtype: Any
-    shape: Any
-    bytes: Raw
-
-
-class _WaveWire(Wave, frozen=True, forbid_unknown_fields=True):
-    """A first-wave entry as it arrives: exactly its four keys."""
+# A map inside a message as it arrives: its values unread (zero-copy slices of the message), its keys
+# known and at most as many as it has fields — so repeated keys, which a Struct would read as the last
+# of them, cannot carry it past the 1024 entries msgpack-python refused.
+_Array = Annotated[dict[Literal["dtype", "shape", "bytes"], Raw], Meta(max_length=3)]  # read by _array
+_WaveMap = Annotated[dict[Literal["worker", "ticket", "indices", "deadline"], Raw], Meta(max_length=4)]  # by _waves
 
 
 _WIRE = dict(frozen=True, tag_field="type", forbid_unknown_fields=True, kw_only=True)
@@ -313,7 +306,7 @@ class _JobWire(Job, tag="job", **_WIRE):
     final: bool  # required on the wire
     cov_factor: _Array | None = None
     explicit: _Array | None = None
-    assign: Annotated[tuple[_WaveWire, ...], Meta(max_length=MAX_ROLLOUTS)] | None = None
+    assign: Annotated[tuple[_WaveMap, ...], Meta(max_length=MAX_ROLLOUTS)] | None = None
     v: Literal[1]
     __post_init__ = _check_decoded
 
@@ -363,17 +356,22 @@ def _fail(reason: str, where: str, what: str):
 
 
 _BIN = msgspec.msgpack.Decoder(memoryview)  # a bin, as a view of the buffer it lies in
+_ANY = msgspec.msgpack.Decoder()
 _F64 = np.dtype(FLOAT)
 _SMALL = 256  # arrays up to this many entries are checked without numpy (see _finite)
 _HUGE = sys.float_info.max
 
 
-def _array(a: _Array, where: str, shape: tuple, nan_ok: bool = False, bound: float | None = None) -> np.ndarray:
+def _array(a: dict, where: str, shape: tuple, nan_ok: bool = False, bound: float | None = None) -> np.ndarray:
     """The float64 array of an array map, a read-only view of the message; ``shape`` entries are ints
-    (must match) or (lo, hi) ranges; ``bound``: every entry has ``|x| <= bound``."""
-    if a.dtype != FLOAT:
-        _fail("dtype", where, f"dtype must be {FLOAT!r}, got {a.dtype!r:.20}")
-    shp = a.shape
+    (must match) or (lo, hi) ranges; ``bound``: every entry has ``|x| <= bound``. Checked in protocol
+    v1's order: key set, dtype, shape, size, byte count, contents."""
+    if len(a) != 3:
+        _fail("field", where, "must be an array map {dtype, shape, bytes}")
+    dtype = _ANY.decode(a["dtype"])
+    if dtype != FLOAT:
+        _fail("dtype", where, f"dtype must be {FLOAT!r}, got {dtype!r:.20}")
+    shp = _ANY.decode(a["shape"])
     if type(shp) is not list or len(shp) != len(shape):
         _fail("shape", where, f"must have {len(shape)} non-negative integer dimensions, got {shp!r:.60}")
     n = 1
@@ -389,7 +387,7 @@ def _array(a: _Array, where: str, shape: tuple, nan_ok: bool = False, bound: flo
     if n > MAX_ELEMENTS:
         _fail("size", where, f"has {n} elements, more than {MAX_ELEMENTS}")
     try:
-        b = _BIN.decode(a.bytes)
+        b = _BIN.decode(a["bytes"])
     except msgspec.DecodeError:
         b = None
     if b is None or len(b) != 8 * n:
@@ -463,23 +461,34 @@ def _explicit(a, seen):
     return None if a is None else _array(a, "job.explicit", ((max(m, 0), MAX_ROLLOUTS), D, B))
 
 
+_WAVE_FIELDS = tuple((f.name, msgspec.msgpack.Decoder(f.type)) for f in msgspec.structs.fields(Wave))
+
+
 def _waves(v, seen) -> tuple[Wave, ...]:
-    """The job's first wave (optional, default none): tickets unique, indices a subset of the job's
-    and no rollout in two entries."""
+    """The job's first wave (optional, default none): each entry a map {worker, ticket, indices,
+    deadline} of :class:`Wave`'s types; tickets unique, indices a subset of the job's and no rollout
+    in two entries."""
     if v is None:
         return ()
     known, got, tickets, out = set(seen["indices"]), set(), set(), []
-    for k, w in enumerate(v):
+    for k, e in enumerate(v):
+        where = f"job.assign[{k}]"
+        if len(e) != 4:
+            _fail("field", "job.assign", f"entry {k} must be a map {{worker, ticket, indices, deadline}}")
+        try:
+            w = Wave(*(dec.decode(e[name]) for name, dec in _WAVE_FIELDS))
+        except msgspec.DecodeError as err:
+            raise CodecError("field", f"{where}: {err}") from None
         ids = set(w.indices)
         if len(ids) != len(w.indices):
-            _fail("field", f"job.assign[{k}].indices", "has repeated indices")
+            _fail("field", f"{where}.indices", "has repeated indices")
         if w.ticket in tickets:
             _fail("field", "job.assign", f"repeats ticket {w.ticket}")
         if not ids <= known or not ids.isdisjoint(got):
             _fail("field", "job.assign", f"entry {k}: indices must be rollouts of the job, each in one entry")
         tickets.add(w.ticket)
         got |= ids
-        out.append(Wave(*astuple(w)))
+        out.append(w)
     return tuple(out)
 
 
@@ -568,19 +577,29 @@ def decode(data: bytes, expect: tuple[type, ...] | type | None = None) -> Messag
             raise CodecError("size", f"message of {len(data)} bytes exceeds {MAX_MESSAGE_BYTES}")
         if type(data) is not bytes:
             data = bytes(data)  # the arrays are views of it: it must not change under them
-        try:
-            w = _DECODER.decode(data)
-        except Exception:  # (the reason is found below, in protocol v1's order)
-            pass
-        else:
-            cls, fields_of = _PUBLIC[type(w)]
-            if expect is None or cls is expect or (type(expect) is tuple and cls in expect):
-                return cls(*fields_of(astuple(w)))
+        if _map_entries(data) <= 1024:  # (more only by repeated keys, which the one pass reads as the last)
+            try:
+                w = _DECODER.decode(data)
+            except Exception:  # (the reason is found below, in protocol v1's order)
+                pass
+            else:
+                cls, fields_of = _PUBLIC[type(w)]
+                if expect is None or cls is expect or (type(expect) is tuple and cls in expect):
+                    return cls(*fields_of(astuple(w)))
         return _decode_v1(data, expect)
     except CodecError:
         raise
     except Exception as e:  # a validator bug must not escape as a crash of a callback
         raise CodecError("invalid", f"{type(e).__name__}: {e}") from None
+
+
+def _map_entries(data: bytes) -> int:
+    """The entry count in the header of a message that starts as a map16 or map32 (0 otherwise)."""
+    if data[:1] == b"\xde":
+        return int.from_bytes(data[1:3], "big")
+    if data[:1] == b"\xdf":
+        return int.from_bytes(data[1:5], "big")
+    return 0
 
 
 _FIELD_DECODERS: dict[tuple[type, str], msgspec.msgpack.Decoder] = {}
@@ -604,7 +623,7 @@ def _as(dec: msgspec.msgpack.Decoder, v: Any, where: str) -> Any:
 
 
 _METRIC_NAME = msgspec.msgpack.Decoder(Name)
-_ARRAY = msgspec.msgpack.Decoder(_Array)
+_ARRAY_MAP = msgspec.msgpack.Decoder(_Array)
 _MISSING = object()
 
 
@@ -648,7 +667,7 @@ def _decode_v1(data: bytes, expect) -> Message:
             out = {}
             for k, x in v.items():
                 key = _as(_METRIC_NAME, k, f"{where} name {k!r:.40}")
-                out[key] = each(key, _as(_ARRAY, x, f"{where}.{key}"), seen)
+                out[key] = each(key, _as(_ARRAY_MAP, x, f"{where}.{key}"), seen)
             v = out
         else:
             v = _field(wire, name, v, where)
