@@ -1,7 +1,7 @@
 """The wire codec: round trips are exact, anything malformed is refused with a reason code, and it
-speaks protocol v1 exactly as the hand-written decoder it replaced (``tests/support/codec_v1.py``, the
-oracle): the same bytes out, the same messages accepted with the same values, the same refusals with
-the same reason codes."""
+speaks protocol v1 exactly as the reference decoder ``tests/support/codec_v1.py`` does (the oracle):
+the same bytes out, the same messages accepted with the same values, the same refusals with the same
+reason codes."""
 
 from __future__ import annotations
 

@@ -23,10 +23,11 @@ strings over 1 MiB, lists over :data:`MAX_ROLLOUTS` entries, maps over 1024 entr
 neither str nor bin, invalid UTF-8 — anywhere in the message, unknown fields included), it is a map
 (``invalid``), its version is the integer 1 (``version``), its type is known and expected (``type``),
 then the fields are checked in the order of :data:`_ORDER` (``field``, ``shape``, ``dtype``, ``size``,
-``finite``). A message that the one pass refuses (or that carries unknown or repeated keys, which it
-does not read as v1 did) is read again as v1 read it — msgpack-python with those limits, the last of
-repeated keys winning, unknown fields dropped — and its fields are put through the same types and
-checks one at a time in that order, so the first fault named is the one v1 named.
+``finite``). A message the one pass does not accept — a fault; an unknown field (the wire forms forbid
+them, so that the limits are still checked in fields v1 ignored); a repeated key whose first value is
+wrong; more than 1024 entries — is read again as v1 read it (msgpack-python with those limits, the
+last of repeated keys winning, unknown fields dropped) and its fields are put through the same types
+and checks one at a time in that order, so the fault named is the one v1 named first.
 
 Costs are bounded: every entry of a result's ``q`` and ``phi`` has ``|x| <=`` :data:`MAX_COST`
 (``1e150``) and each rollout's total ``sum(q row) + phi`` (float64, as the learner sums it) is finite,
