@@ -22,7 +22,7 @@ import pytest
 import zenoh
 
 from pi2_dist.core import registry
-from pi2_dist.core.toml import tomllib
+import tomllib
 from pi2_dist.transport.secure import RX_MAX_MESSAGE_SIZE, acl_config
 
 DEPLOY = Path(__file__).resolve().parents[1] / "deploy"

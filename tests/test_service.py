@@ -488,7 +488,7 @@ def test_config_toml_with_flags_overriding_it(tmp_path):
                         "--no-progress"], capture_output=True, text=True, timeout=90)
     assert p.returncode == 0, p.stderr
     assert_same_curve(out, KIN, 3, 5, 13, p.stderr)
-    from pi2_dist.core.toml import tomllib
+    import tomllib
 
     resolved = tomllib.loads((out / "config.toml").read_text())["run"]
     assert resolved["updates"] == 3 and resolved["rollouts"] == 5 and resolved["reuse"] == 4 and resolved["run_id"]

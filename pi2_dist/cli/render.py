@@ -50,7 +50,7 @@ def run_task(run_dir: Path) -> str | None:
     """Task name recorded in a run directory (``config.toml``, ``run.json``, ``config.json``, ``meta.json``)."""
     toml = run_dir / "config.toml"
     if toml.is_file():
-        from pi2_dist.core.toml import tomllib
+        import tomllib
 
         try:
             doc = tomllib.loads(toml.read_text())
@@ -73,7 +73,7 @@ def run_task(run_dir: Path) -> str | None:
 
 def run_updates(run_dir: Path) -> int | None:
     """Number of updates U of the run (``config.toml`` [run] updates), if recorded."""
-    from pi2_dist.core.toml import tomllib
+    import tomllib
 
     try:
         doc = tomllib.loads((run_dir / "config.toml").read_text())

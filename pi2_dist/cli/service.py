@@ -36,7 +36,7 @@ def _split_config(path: Optional[Path]) -> tuple[dict, Optional[Path]]:
     if not path.is_file():
         fail(f"cannot read config file {path}: no such file")
     if path.suffix.lower() == ".toml":
-        from pi2_dist.core.toml import tomllib
+        import tomllib
 
         try:
             with open(path, "rb") as f:

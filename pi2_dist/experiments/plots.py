@@ -188,7 +188,7 @@ def plot_run(d: Path, out_dir: Path) -> list[Path]:
 
 def _run_meta(d: Path) -> dict:
     if (d / "config.toml").is_file():
-        from pi2_dist.core.toml import tomllib
+        import tomllib
 
         try:
             with open(d / "config.toml", "rb") as f:

@@ -1141,7 +1141,7 @@ def write_config(cfg: LearnerConfig) -> None:
 
 
 def read_config(run_dir: Path) -> LearnerConfig:
-    from pi2_dist.core.toml import tomllib
+    import tomllib
 
     with open(Path(run_dir) / "config.toml", "rb") as f:
         return LearnerConfig.from_toml(tomllib.load(f))

@@ -10,10 +10,7 @@ from __future__ import annotations
 import functools
 from importlib import resources
 
-try:
-    import tomllib
-except ModuleNotFoundError:  # Python 3.10
-    import tomli as tomllib
+import tomllib
 
 FILE = "tuned.toml"
 
