@@ -266,6 +266,13 @@ class RolloutOptimizer(Optimizer):
             precomputed = None if precomputed is None else precomputed[ok]
         return eps, q, phi, precomputed
 
+    def _skip(self, eps, q, phi) -> int:
+        """No usable rollout in the update: θ stays, the update counts as skipped and nothing is kept
+        for reuse; returns the rollouts used (0)."""
+        self.skipped_updates += 1
+        self._keep_best(eps, q, phi, None, self.theta, self.theta)
+        return 0
+
     def _keep_best(self, eps, q, phi, total, theta_old, theta_new) -> None:
         """Rollout reuse: keep the ``n_reuse`` rollouts of lowest ``total (K,)`` and re-express their
         noise against the new θ (``total`` may be None when there are no rollouts)."""

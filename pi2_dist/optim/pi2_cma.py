@@ -74,11 +74,9 @@ class PI2CMA(RolloutOptimizer):
 
     def _learn(self, b: Batch, q_new, phi_new, ok_new) -> int:
         eps, q, phi, _ = self._usable_rollouts(b, q_new, phi_new, ok_new)
-        theta_old = self.theta
         if len(q) == 0:
-            self.skipped_updates += 1
-            self._keep_best(eps, q, phi, None, theta_old, theta_old)
-            return 0
+            return self._skip(eps, q, phi)
+        theta_old = self.theta
         N = self.n_steps
         Meps = pi2.project_noise(eps, self.g, self.R)  # 2.1
         c = pi2.control_costs(theta_old, Meps, self.R)  # (K,N)

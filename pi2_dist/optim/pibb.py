@@ -39,11 +39,9 @@ class PIBB(RolloutOptimizer):
 
     def _learn(self, b: Batch, q_new, phi_new, ok_new) -> int:
         eps, q, phi, _ = self._usable_rollouts(b, q_new, phi_new, ok_new)
-        theta_old = self.theta
         if len(q) == 0:
-            self.skipped_updates += 1
-            self._keep_best(eps, q, phi, None, theta_old, theta_old)
-            return 0
+            return self._skip(eps, q, phi)
+        theta_old = self.theta
         J = episode_costs(theta_old, eps, q, phi, self.R)  # (K,)
         P = episode_weights(J, self.h)  # (K,)
         new_theta = theta_old + np.einsum("k,kdb->db", P, eps.mean(axis=1))
