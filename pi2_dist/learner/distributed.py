@@ -469,8 +469,9 @@ class DistributedLearner:
     def _make_room(self, n: int = 1) -> int:
         """At the member cap: forget up to ``n`` members that were given work and never answered any
         (each missed a deadline or lost to a backup, and sent no result even late) and hold none now, in
-        one pass over the members; returns how many. A member that has not had work yet keeps its seat (an honest worker that has
-        just joined must not lose it to a flood of tokens). Their tokens wait for a seat again."""
+        one pass over the members; returns how many. A member that has not had work yet keeps its seat
+        (an honest worker that has just joined must not lose it to a flood of tokens). Their tokens wait
+        for a seat again."""
         checkers = {c.checker for c in self.checks.values()}
         out = []
         for name in self._tokens:
@@ -710,7 +711,7 @@ class DistributedLearner:
         while True:
             if self._rollback_to is not None:  # the open update is void: assign nothing more of it
                 return
-            self._drain_ready()  # a result that came in while the learner was busy counts before its deadline is judged
+            self._drain_ready()  # what queued up behind the one event the last wait took counts before deadlines
             now = time.monotonic()
             for t in self.sched.expire(now):
                 log.warning("worker %s missed its deadline for %d rollouts of update %d; reassigning",
