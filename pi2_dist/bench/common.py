@@ -36,6 +36,11 @@ class BenchConfig:
     fake_updates: int = 8
     verify_updates: int = 300  # measured updates per run of the verification section (after probation)
     verify_lead: int = 0  # updates more per run before the window may start (room for a late worker to join in)
+    fleet_algo: str = "pi2"  # the fleet section: one updater's comparison over seeds
+    fleet_seeds: int = 10  # seeds run concurrently
+    fleet_seeds_sequential: int = 3  # seeds run one at a time (the contrast, and the curves compared)
+    fleet_concurrent: int = 10
+    fleet_updates: int = 100
     sections: tuple[str, ...] = ("raw", "local", "pool", "ray", "latency", "wire", "capacity", "work", "verify")
 
     @property

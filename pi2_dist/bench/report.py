@@ -17,7 +17,7 @@ from .common import BenchConfig, merge
 
 log = logging.getLogger("pi2.bench")
 
-SECTIONS = ("raw", "local", "pool", "ray", "latency", "wire", "capacity", "scaling", "work", "verify")
+SECTIONS = ("raw", "local", "pool", "ray", "latency", "wire", "capacity", "scaling", "work", "verify", "fleet")
 
 
 def machine() -> dict:
@@ -162,6 +162,12 @@ def run_bench(cfg: BenchConfig, *, say: Callable[[str], None] = print, scaling: 
             pts.append({"workers": W, "rollouts_per_s": s["rollouts_per_s"], "update_ms": s["update_ms_median"]})
             say(f"  W={W:3d} {s['rollouts_per_s']:10.1f} rollouts/s   update {s['update_ms_median']:.3f} ms")
         rep["scaling"] = pts
+    if "fleet" in sec:
+        from .fleet import run_fleet
+
+        say(f"fleet: {cfg.fleet_seeds} seeds of {cfg.fleet_algo}, {cfg.fleet_concurrent} runs at once, against "
+            f"{cfg.fleet_seeds_sequential} one at a time, {cfg.fleet_updates} updates, W={cfg.workers}")
+        rep["fleet"] = run_fleet(cfg, say=say)
     if "capacity" in sec:
         say(f"learner capacity: fake workers, {1e3 * cfg.fake_rollout_s:g} ms per rollout, "
             f"{cfg.fake_processes} processes:")
@@ -241,6 +247,12 @@ def targets(rep: dict) -> list[dict]:
             "<= 0.10", c <= 0.10)
         w = _get(v, "default", "cost_within_run_pooled")
         add("the same, against the run's own unchecked updates (pooled)", w, "<= 0.10", w <= 0.10)
+    fl = rep.get("fleet", {})
+    if fl:
+        c = fl["median"]["concurrent_of_limit"]
+        add(f"{fl['concurrent']} concurrent runs / simulator batch limit (median of rounds)", round(c, 4), ">= 0.90",
+            c >= 0.9)
+        add("their curves equal one run at a time", fl["curves_equal"], "bit for bit", fl["curves_equal"])
     wr = rep.get("wire", {})
     if wr:
         add("result bytes per rollout depend on D·B", "no (q is (n,N))", "independent", True)

@@ -36,7 +36,7 @@ def bench_cmd(
     reuse: int = typer.Option(5, "--reuse", help="rollouts reused from the previous update"),
     seed: int = typer.Option(0, "--seed"),
     only: str = typer.Option("", "--only", help="comma list of sections: raw,local,pool,ray,latency,wire,"
-                                                 "capacity,scaling,work,verify (default: all)"),
+                                                 "capacity,scaling,work,verify,fleet (default: all)"),
     skip: str = typer.Option("", "--skip", help="comma list of sections to leave out"),
     tiny_task: str = typer.Option("viapoint-kin-2", "--tiny-task", help="task of the update-latency measurement"),
     tiny_rollouts: int = typer.Option(4, "--tiny-rollouts", help="K of the update-latency measurement"),
@@ -55,6 +55,9 @@ def bench_cmd(
                                     help="updates more per run of the verify section, before its window may start "
                                          "(room for a worker that joins in late)"),
     plot: Optional[Path] = typer.Option(None, "--plot", help="write the scaling figure of this run (PNG)"),
+    fleet_seeds: int = typer.Option(10, "--fleet-seeds", help="seeds the fleet section runs concurrently"),
+    fleet_concurrent: int = typer.Option(10, "--fleet-concurrent", help="runs at once in the fleet section"),
+    fleet_updates: int = typer.Option(100, "--fleet-updates", help="updates per run of the fleet section"),
 ) -> None:
     """Measure rollouts/s and update latency: raw limit, pi2 local, multiprocessing.Pool and Ray; the cost of
     verification (pi2 local with checks off, at the default rate, all checked)."""
@@ -69,6 +72,8 @@ def bench_cmd(
         fail("--updates, --warmup and --rounds must be >= 1")
     if rollouts < 1 or not 0 <= reuse < rollouts:
         fail(f"need --rollouts >= 1 and 0 <= --reuse < --rollouts, got K={rollouts}, reuse={reuse}")
+    if fleet_seeds < 1 or fleet_concurrent < 1 or fleet_updates < 1:
+        fail("--fleet-seeds, --fleet-concurrent and --fleet-updates must be >= 1")
     if verify_updates < 1 or verify_lead < 0:
         fail(f"need --verify-updates >= 1 and --verify-lead >= 0, got {verify_updates} and {verify_lead}")
     if tiny_rollouts < 1 or tiny_updates < 2 or fake_processes < 1 or fake_sessions < 1 or fake_updates < 1 or fake_rollout_ms < 0:
@@ -86,7 +91,9 @@ def bench_cmd(
                       fake_workers=_ints(fake_workers, "--fake-workers"), fake_processes=fake_processes,
                       fake_sessions=fake_sessions, fake_per_worker=_ints(fake_per_worker, "--fake-per-worker"),
                       fake_rollout_s=fake_rollout_ms / 1e3, fake_updates=fake_updates,
-                      verify_updates=verify_updates, verify_lead=verify_lead, sections=tuple(sections))
+                      verify_updates=verify_updates, verify_lead=verify_lead, sections=tuple(sections),
+                      fleet_seeds=fleet_seeds, fleet_concurrent=fleet_concurrent, fleet_updates=fleet_updates,
+                      fleet_seeds_sequential=min(3, fleet_seeds))
     rep = run_bench(cfg, scaling=_ints(scaling, "--scaling"))
     print()
     print(table(rep))

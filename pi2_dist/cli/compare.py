@@ -58,6 +58,26 @@ def _check_common(updates: int, rollouts: int, noise: str, annealing: str) -> No
         fail(f"unknown annealing {annealing!r}; known: {', '.join(ANNEALING)}")
 
 
+def _fleet(local_workers: int, connect: list[str], concurrent: int) -> tuple[str, ...]:
+    """``--local-workers``, ``--connect`` and ``--concurrent`` checked together; the endpoints."""
+    if concurrent < 1:
+        fail(f"--concurrent must be >= 1, got {concurrent}")
+    if local_workers < 0:
+        fail(f"--local-workers must be >= 0, got {local_workers}")
+    if local_workers and connect:
+        fail("give --local-workers or --connect, not both")
+    if concurrent > 1 and not (local_workers or connect):
+        fail("--concurrent runs go through the service: add --local-workers W or --connect EP")
+    if not connect:
+        return ()
+    from pi2_dist.transport.session import SessionConfigError, check_endpoint
+
+    try:
+        return tuple(check_endpoint(e) for e in connect)
+    except SessionConfigError as e:
+        fail(f"--connect: {e}")
+
+
 def compare(
     task: str = typer.Option(..., "--task", help="registered task name (see `pi2 tasks`)"),
     algos: str = typer.Option("pi2,pi2-cma,pibb,cma-es,reinforce,enac", "--algos", help="comma-separated updaters"),
@@ -70,6 +90,8 @@ def compare(
     annealing: str = typer.Option("linear", "--annealing", help=f"σ schedule: {', '.join(ANNEALING)}"),
     set_: List[str] = typer.Option([], "--set", help="override a setting: ALGO.KEY=VALUE (e.g. enac.alpha=0.3)"),
     local_workers: int = typer.Option(0, "--local-workers", help="run through the service with W local workers (0: in-process)"),
+    connect: List[str] = typer.Option([], "--connect", help="run through the service on the fleet behind this router"),
+    concurrent: int = typer.Option(1, "--concurrent", help="runs at once on the same workers (needs --local-workers or --connect)"),
     threads: int = typer.Option(1, "--threads", help="simulation threads (in-process)"),
     out: Path = typer.Option(..., "--out", help="output directory (compare.json, per-seed runs, plots)"),
     plots: bool = typer.Option(True, "--plots/--no-plots", help="draw the figures into DIR"),
@@ -86,9 +108,11 @@ def compare(
     if seeds < 1 or first_seed < 0 or not 0 <= reuse < rollouts or local_workers < 0:
         fail("need seeds >= 1, first seed >= 0, 0 <= reuse < rollouts, local workers >= 0")
     task_or_fail(task)
+    connect = _fleet(local_workers, connect, concurrent)
     cfg = CompareConfig(task=task, algos=tuple(names), seeds=tuple(range(first_seed, first_seed + seeds)),
                         updates=updates, out=out, rollouts=rollouts, reuse=reuse, noise=noise, annealing=annealing,
-                        params=_params(set_, names), local_workers=local_workers, threads=threads)
+                        params=_params(set_, names), local_workers=local_workers, threads=threads,
+                        connect=connect, concurrent=concurrent)
     try:
         doc = run_compare(cfg, log=typer.echo)
     except (RuntimeError, ValueError) as e:
@@ -126,6 +150,9 @@ def sweep(
     rollouts: int = typer.Option(10, "--rollouts", "-K", help="rollouts per update"),
     noise: str = typer.Option("rollout", "--noise", help=f"noise mode: {', '.join(NOISE_MODES)}"),
     annealing: str = typer.Option("linear", "--annealing", help=f"σ schedule: {', '.join(ANNEALING)}"),
+    local_workers: int = typer.Option(0, "--local-workers", help="run through the service with W local workers (0: in-process)"),
+    connect: List[str] = typer.Option([], "--connect", help="run through the service on the fleet behind this router"),
+    concurrent: int = typer.Option(1, "--concurrent", help="runs at once on the same workers (needs --local-workers or --connect)"),
     out: Path = typer.Option(..., "--out", help="directory for sweep-<task>-<algo>-<steps>.json"),
 ) -> None:
     """Grid over a baseline's learning rate; prints every point and the best."""
@@ -141,10 +168,15 @@ def sweep(
     if seeds < 1 or first_seed < 0:
         fail("need seeds >= 1 and first seed >= 0")
     task_or_fail(task)
+    connect = _fleet(local_workers, connect, concurrent)
     cfg = SweepConfig(task=task, algo=algo, alphas=_floats(alphas, "--alphas"), steps=tuple(steps),
                       seeds=tuple(range(first_seed, first_seed + seeds)), updates=updates, out=out,
-                      rollouts=rollouts, noise=noise, annealing=annealing)
-    doc = run_sweep(cfg, log=typer.echo)
+                      rollouts=rollouts, noise=noise, annealing=annealing, local_workers=local_workers,
+                      connect=connect, concurrent=concurrent)
+    try:
+        doc = run_sweep(cfg, log=typer.echo)
+    except (RuntimeError, ValueError) as e:
+        fail(str(e))
     b = doc["best"]
     typer.echo(f"best: step={b['step']} alpha={b['alpha']:g} (stays below 1 cm on {b['reached']}/{b['of']} seeds, "
                f"median {b['median_rollouts']} rollouts)")

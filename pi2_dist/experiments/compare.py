@@ -10,16 +10,31 @@ Layout of a compare directory::
 The rollouts are run by an *executor* ``(task, optimizer, run_dir) -> curve``:
 :func:`inprocess_executor` runs them in this process, :class:`ServiceExecutor` through the
 distributed service (``--local-workers W``: one router and W worker processes shared by every
-algorithm and seed; each run is its own learner with its own run id). Switching is the
-``executor`` argument of :func:`run_compare`.
+algorithm and seed, or ``--connect EP``: a fleet that is already up; each run is its own learner
+with its own run id). Switching is the ``executor`` argument of :func:`run_compare`.
+
+**Concurrent runs** (``--concurrent N``): up to N learners at once against the same workers, each in a
+thread of this process. A run's rollouts are pure functions of its seeds, θ and σ, so its curve is the
+one it has alone, bit for bit; the workers take the runs' assignments in turn
+(:mod:`pi2_dist.worker.fair`), so no run waits behind another's backlog. The same from a script::
+
+    from pathlib import Path
+    from pi2_dist.experiments.compare import RunSpec, ServiceExecutor, run_concurrent
+
+    with ServiceExecutor(workers=2, log_dir=Path("runs/logs")) as fleet:  # or connect=["tcp/10.0.0.1:7447"]
+        specs = [RunSpec("viapoint-10", "pi2", seed=s, out=Path(f"runs/pi2/seed{s}")) for s in range(10)]
+        for spec, res in zip(specs, run_concurrent(fleet, specs, concurrent=10)):
+            print(spec.seed, res["final_cost"], len(res["_curve"]))
 """
 
 from __future__ import annotations
 
 import json
 import math
+import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
+from concurrent.futures import FIRST_COMPLETED, ThreadPoolExecutor, wait
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -56,6 +71,8 @@ class CompareConfig:
     threshold: float = THRESHOLD
     local_workers: int = 0  # 0: in-process; W > 0: through the service with W local workers
     threads: int = 1
+    connect: tuple[str, ...] = ()  # through the service on a fleet that is already up (instead of local workers)
+    concurrent: int = 1  # runs at once (the service only)
 
 
 def inprocess_executor(task: Task, opt, out: Path | None = None, *, threads: int = 1) -> list[CurveRow]:
@@ -66,12 +83,19 @@ def inprocess_executor(task: Task, opt, out: Path | None = None, *, threads: int
 
 class ServiceExecutor:
     """Rollouts through the Zenoh service: a local router and ``workers`` worker processes (spawned),
-    shared by all runs of a comparison. Use as a context manager; every call runs one learner."""
+    shared by all runs of a comparison — or, with ``connect``, the routers of a fleet that is already up
+    (each run then starts when one worker has joined). Use as a context manager; every call runs one
+    learner, and calls from several threads run side by side (:func:`run_concurrent`)."""
 
-    def __init__(self, workers: int, log_dir: Path, *, threads: int = 1) -> None:
-        if workers < 1:
+    def __init__(self, workers: int = 0, log_dir: Path | None = None, *, threads: int = 1,
+                 connect: Sequence[str] = ()) -> None:
+        if connect and workers:
+            raise ValueError("give local workers or endpoints to connect to, not both")
+        if not connect and workers < 1:
             raise ValueError(f"need at least one worker, got {workers}")
-        self.workers, self.threads, self.log_dir = int(workers), int(threads), Path(log_dir)
+        self.workers, self.threads = int(workers), int(threads)
+        self.log_dir = Path(log_dir) if log_dir is not None else Path("runs") / "logs"
+        self.connect = tuple(connect)
         self._procs: list = []
         self.endpoint: str | None = None
 
@@ -79,6 +103,10 @@ class ServiceExecutor:
         import multiprocessing as mp
 
         from pi2_dist.supervisor.local import start_router, start_workers
+
+        if self.connect:
+            self.endpoint = self.connect[0]
+            return self
 
         ctx = mp.get_context("spawn")
         self.log_dir.mkdir(parents=True, exist_ok=True)
@@ -106,11 +134,13 @@ class ServiceExecutor:
 
         if self.endpoint is None:
             raise RuntimeError("ServiceExecutor used outside its `with` block")
+        if out is None:
+            raise ValueError("a run through the service needs a run directory")
         cfg = LearnerConfig(task=task.name, updates=opt.n_updates, rollouts=opt.K, seed=opt.seed, out=Path(out),
-                            connect=[self.endpoint], algo=opt.algo, reuse=opt.n_reuse, noise=opt.noise_mode,
-                            annealing=opt.annealing, run_id=f"cmp-{opt.algo}-s{opt.seed}-{secrets.token_hex(3)}",
-                            progress=False)
-        return DistributedLearner(cfg, task, opt).run(wait_workers=self.workers)
+                            connect=list(self.connect) or [self.endpoint], algo=opt.algo, reuse=opt.n_reuse,
+                            noise=opt.noise_mode, annealing=opt.annealing,
+                            run_id=f"cmp-{opt.algo}-s{opt.seed}-{secrets.token_hex(3)}", progress=False)
+        return DistributedLearner(cfg, task, opt).run(wait_workers=self.workers or 1)
 
 
 def algo_settings(cfg: CompareConfig, algo: str) -> dict:
@@ -148,30 +178,115 @@ def run_one(task: Task, algo: str, seed: int, kw: dict, out: Path | None, execut
     return res
 
 
+@dataclass(frozen=True)
+class RunSpec:
+    """One run of :func:`run_concurrent`: ``kw`` are the optimizer's settings (as for
+    :func:`~pi2_dist.optim.factory.make_optimizer`: ``n_updates``, ``n_rollouts``, ``noise_mode`` …)."""
+
+    task: str
+    algo: str
+    seed: int
+    out: Path | None = None
+    kw: dict = field(default_factory=dict)
+
+
+def run_concurrent(executor: Executor, specs: Sequence[RunSpec], *, concurrent: int = 1,
+                   on_done: Callable[[RunSpec, dict], None] | None = None) -> list[dict]:
+    """Run ``specs`` with up to ``concurrent`` at once (threads; the service's learners spend most of
+    their time waiting on the workers); returns their :func:`run_one` results in the order of
+    ``specs``. ``on_done(spec, result)`` is called as each run ends (from this thread). The first run
+    that raises stops the others from starting; those already running finish, then it is raised."""
+    if concurrent < 1:
+        raise ValueError(f"concurrent must be >= 1, got {concurrent}")
+    tasks: dict[str, Task] = {}
+    for sp in specs:
+        if sp.task not in tasks:
+            tasks[sp.task] = registry.make(sp.task)
+    results: list[dict | None] = [None] * len(specs)
+    if concurrent == 1 or len(specs) <= 1:
+        for i, sp in enumerate(specs):
+            results[i] = run_one(tasks[sp.task], sp.algo, sp.seed, sp.kw, sp.out, executor)
+            if on_done:
+                on_done(sp, results[i])
+        return results  # type: ignore[return-value]
+    failed = threading.Event()
+
+    def one(i: int) -> dict:
+        if failed.is_set():
+            raise _NotStarted()
+        sp = specs[i]
+        try:
+            return run_one(tasks[sp.task], sp.algo, sp.seed, sp.kw, sp.out, executor)
+        except BaseException:
+            failed.set()
+            raise
+
+    first: BaseException | None = None
+    with ThreadPoolExecutor(max_workers=min(concurrent, len(specs)), thread_name_prefix="pi2-run") as pool:
+        pending = {pool.submit(one, i): i for i in range(len(specs))}
+        while pending:
+            done, _ = wait(pending, return_when=FIRST_COMPLETED)
+            for f in done:
+                i = pending.pop(f)
+                e = f.exception()
+                if e is None:
+                    results[i] = f.result()
+                    if on_done:
+                        on_done(specs[i], results[i])
+                elif first is None and not isinstance(e, _NotStarted):
+                    first = e
+    if first is not None:
+        raise first
+    return results  # type: ignore[return-value]
+
+
+class _NotStarted(Exception):
+    """A run of :func:`run_concurrent` not started because another one failed."""
+
+
+def _log_run(log: Callable[[str], None], task: str, algo: str, seed: int, r: dict) -> None:
+    reach = "not reached" if r["rollouts_to_threshold"] is None else f"{r['rollouts_to_threshold']} rollouts"
+    log(f"{task} {algo:<9} seed {seed}: cost {r['final_cost']:.4g}, via {100 * r['final_via_error']:.2f} cm, "
+        f"1 cm after {reach}, {r['wall_s']:.1f} s")
+
+
+def service_executor(cfg) -> ServiceExecutor | None:
+    """The executor a config asks for: local workers, a fleet to connect to, or ``None`` (in-process)."""
+    if cfg.connect:
+        return ServiceExecutor(connect=cfg.connect, log_dir=cfg.out / "logs", threads=cfg.threads)
+    if cfg.local_workers > 0:
+        return ServiceExecutor(cfg.local_workers, cfg.out / "logs", threads=cfg.threads)
+    if cfg.concurrent > 1:
+        raise ValueError("concurrent runs go through the service: give local workers or endpoints to connect to")
+    return None
+
+
 def run_compare(cfg: CompareConfig, *, executor: Executor | None = None,
                 log: Callable[[str], None] | None = None) -> dict:
     """Run every algorithm on every seed, write the directory, return the ``compare.json`` content."""
     if executor is None:
-        if cfg.local_workers > 0:
-            with ServiceExecutor(cfg.local_workers, cfg.out / "logs", threads=cfg.threads) as ex:
+        ex = service_executor(cfg)
+        if ex is not None:
+            with ex:
                 return run_compare(cfg, executor=ex, log=log)
         executor = lambda task, opt, out: inprocess_executor(task, opt, out, threads=cfg.threads)  # noqa: E731
-    task = registry.make(cfg.task)
+    registry.make(cfg.task)  # an unknown task fails before any directory is made
     cfg.out.mkdir(parents=True, exist_ok=True)
+    specs = [RunSpec(cfg.task, algo, seed, cfg.out / algo / f"seed{seed}", algo_settings(cfg, algo))
+             for algo in cfg.algos for seed in cfg.seeds]
+    t0 = time.perf_counter()
+    done = run_concurrent(executor, specs, concurrent=cfg.concurrent,
+                          on_done=(lambda sp, r: _log_run(log, cfg.task, sp.algo, sp.seed, r)) if log else None)
+    wall = time.perf_counter() - t0
+    # every rollout simulated: the noisy ones and each update's noiseless evaluation
+    simulated = int(sum(r["rollouts"] + len(r["_curve"]) for r in done))
     results: dict[str, dict] = {}
     for algo in cfg.algos:
-        kw = algo_settings(cfg, algo)
-        runs = []
-        for seed in cfg.seeds:
-            r = run_one(task, algo, seed, kw, cfg.out / algo / f"seed{seed}", executor)
-            runs.append(r)
-            if log:
-                reach = "not reached" if r["rollouts_to_threshold"] is None else f"{r['rollouts_to_threshold']} rollouts"
-                log(f"{cfg.task} {algo:<9} seed {seed}: cost {r['final_cost']:.4g}, via {100 * r['final_via_error']:.2f} cm, "
-                    f"1 cm after {reach}, {r['wall_s']:.1f} s")
+        runs = [r for sp, r in zip(specs, done) if sp.algo == algo]
         results[algo] = summarize(runs, runs[0]["_settings"])  # the same for every seed
     doc = {"task": cfg.task, "config": _jsonable(asdict(cfg)), "threshold": {"metric": THRESHOLD_METRIC,
-           "value": cfg.threshold}, "algos": results}
+           "value": cfg.threshold}, "algos": results, "wall_s": wall,
+           "rollouts_simulated": simulated}
     (cfg.out / "compare.json").write_text(json.dumps(doc, indent=1))
     return doc
 

@@ -19,7 +19,8 @@ from pathlib import Path
 import numpy as np
 
 from pi2_dist.core import registry
-from pi2_dist.experiments.compare import THRESHOLD_METRIC, Executor, inprocess_executor, reach_stats, run_one
+from pi2_dist.experiments.compare import (THRESHOLD_METRIC, Executor, RunSpec, inprocess_executor, reach_stats,
+                                          run_concurrent, service_executor)
 
 
 @dataclass(frozen=True)
@@ -34,6 +35,10 @@ class SweepConfig:
     rollouts: int = 10
     noise: str = "rollout"
     annealing: str = "linear"
+    local_workers: int = 0  # 0: in-process; W > 0: through the service with W local workers
+    connect: tuple[str, ...] = ()  # through the service on a fleet that is already up
+    concurrent: int = 1  # runs at once (the service only)
+    threads: int = 1
 
 
 def score(point: dict) -> tuple:
@@ -42,29 +47,52 @@ def score(point: dict) -> tuple:
     return (-point["reached"], math.inf if med is None else med, point["mean_log10_final_cost"])
 
 
+def _point(step: str, alpha: float, runs: list[dict]) -> dict:
+    stay = reach_stats([r["rollouts_to_stay"] for r in runs])
+    first = reach_stats([r["rollouts_to_threshold"] for r in runs])
+    cost = np.array([r["final_cost"] for r in runs])
+    return {"step": step, "alpha": float(alpha), "reached": stay["reached"], "of": len(runs),
+            "median_rollouts": stay["median"], "first_hit_median": first["median"],
+            "first_hit_reached": first["reached"],
+            "mean_log10_final_cost": float(np.mean(np.log10(np.where(np.isfinite(cost) & (cost > 0), cost, 1e300)))),
+            "mean_final_via_error": float(np.nanmean([r["final_via_error"] for r in runs]))}
+
+
 def run_sweep(cfg: SweepConfig, *, executor: Executor | None = None,
               log: Callable[[str], None] | None = None) -> dict:
-    executor = executor or inprocess_executor
-    task = registry.make(cfg.task)
-    points = []
-    for step in cfg.steps:
-        for alpha in cfg.alphas:
-            kw = dict(n_updates=cfg.updates, n_rollouts=cfg.rollouts, n_reuse=0, noise_mode=cfg.noise,
-                      annealing=cfg.annealing, alpha=float(alpha), step=step)
-            runs = [run_one(task, cfg.algo, s, kw, None, executor) for s in cfg.seeds]
-            stay = reach_stats([r["rollouts_to_stay"] for r in runs])
-            first = reach_stats([r["rollouts_to_threshold"] for r in runs])
-            cost = np.array([r["final_cost"] for r in runs])
-            p = {"step": step, "alpha": float(alpha), "reached": stay["reached"], "of": len(runs),
-                 "median_rollouts": stay["median"], "first_hit_median": first["median"],
-                 "first_hit_reached": first["reached"],
-                 "mean_log10_final_cost": float(np.mean(np.log10(np.where(np.isfinite(cost) & (cost > 0), cost, 1e300)))),
-                 "mean_final_via_error": float(np.nanmean([r["final_via_error"] for r in runs]))}
-            points.append(p)
+    if executor is None:
+        ex = service_executor(cfg)
+        if ex is not None:
+            with ex:
+                return run_sweep(cfg, executor=ex, log=log)
+        executor = inprocess_executor
+    registry.make(cfg.task)
+    service = cfg.local_workers > 0 or bool(cfg.connect)
+    grid = [(step, alpha) for step in cfg.steps for alpha in cfg.alphas]
+    specs = [RunSpec(cfg.task, cfg.algo, s,
+                     # a learner writes a run directory; in-process runs keep nothing
+                     cfg.out / "runs" / f"{step}-alpha{alpha:g}" / f"seed{s}" if service else None,
+                     dict(n_updates=cfg.updates, n_rollouts=cfg.rollouts, n_reuse=0, noise_mode=cfg.noise,
+                          annealing=cfg.annealing, alpha=float(alpha), step=step))
+             for step, alpha in grid for s in cfg.seeds]
+    n = len(cfg.seeds)
+    finished: dict[int, dict] = {}
+    by_point: dict[int, dict] = {}
+
+    def on_done(sp: RunSpec, r: dict) -> None:  # a grid point is summarized when its last seed ends
+        i = next(i for i, x in enumerate(specs) if x is sp)
+        finished[i] = r
+        g = i // n
+        if all(k in finished for k in range(g * n, (g + 1) * n)):
+            by_point[g] = _point(*grid[g], [finished[k] for k in range(g * n, (g + 1) * n)])
             if log:
-                log(f"{cfg.task} {cfg.algo} step={step:<10} alpha={alpha:<8g} stays {p['reached']}/{p['of']}, "
-                    f"median {p['median_rollouts']} (first hit {p['first_hit_median']}), log10 cost {p['mean_log10_final_cost']:.2f}, "
-                    f"via {100 * p['mean_final_via_error']:.2f} cm")
+                p = by_point[g]
+                log(f"{cfg.task} {cfg.algo} step={p['step']:<10} alpha={p['alpha']:<8g} stays {p['reached']}/{p['of']}, "
+                    f"median {p['median_rollouts']} (first hit {p['first_hit_median']}), log10 cost "
+                    f"{p['mean_log10_final_cost']:.2f}, via {100 * p['mean_final_via_error']:.2f} cm")
+
+    run_concurrent(executor, specs, concurrent=cfg.concurrent, on_done=on_done)
+    points = [by_point[g] for g in range(len(grid))]
     best = min(points, key=score)
     doc = {"task": cfg.task, "algo": cfg.algo, "seeds": list(cfg.seeds), "updates": cfg.updates,
            "metric": THRESHOLD_METRIC, "points": points, "best": best}

@@ -33,6 +33,8 @@ from pi2_dist.protocol import codec, keys
 from pi2_dist.transport.session import BLOCK, guarded, make_config, open_session
 from pi2_dist.sim.execute import Stopwatch, report_rollouts
 
+from .fair import FairQueue
+
 log = logging.getLogger("pi2.worker")
 
 BROADCAST_GRACE = 0.1  # seconds an assignment waits for its job's broadcast before querying the learner
@@ -81,7 +83,7 @@ class Worker:
         self.caps = keys.Capabilities(cfg.worker_id, cfg.kind, cfg.concurrency, self.tasks, waves=True)
         self.token_key = keys.worker_token(self.caps)
         self.rejects = codec.Rejects(log)
-        self.assignments: queue.Queue[codec.Assign] = queue.Queue(maxsize=ASSIGN_QUEUE_MAX)
+        self.assignments = FairQueue(ASSIGN_QUEUE_MAX)  # round robin over the runs served (worker/fair.py)
         self._jobs: OrderedDict[str, codec.Job] = OrderedDict()  # digest -> job (first copy wins)
         self._latest: dict[tuple[str, str], int] = {}  # (run, epoch) -> newest update run
         self._waves: OrderedDict[tuple[str, str, int], None] = OrderedDict()  # jobs whose first wave we took
@@ -109,7 +111,7 @@ class Worker:
     def _enqueue(self, a: codec.Assign, source: str) -> None:
         """Queue an assignment for the main thread; never blocks (a full queue drops and counts it)."""
         try:
-            self.assignments.put_nowait(a)
+            self.assignments.put_nowait(a.run, a)
         except queue.Full:
             self.rejects.add("queue_full", f"run {a.run} update {a.update} ticket {a.ticket}: {ASSIGN_QUEUE_MAX} "
                              "assignments already waiting", source)
