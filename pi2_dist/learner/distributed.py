@@ -42,6 +42,7 @@ from pi2_dist.learner.verify import PROBATION, RATE, Check, Verifier, same_rows
 from pi2_dist.protocol import codec, keys
 from pi2_dist.protocol.keys import printable
 from pi2_dist.learner.scheduler import AcceptedRollout, Scheduler
+from pi2_dist.learner.status import RunReport
 from pi2_dist.transport.session import BLOCK, guarded, make_config, open_session
 from pi2_dist.sim.execute import report_rollouts, rollout_params
 
@@ -192,6 +193,9 @@ class DistributedLearner:
         self._outcasts = frozenset(self.verifier.quarantined_workers())
         self.t_start = time.monotonic()
         self.last_warn = 0.0
+        self.first_update = max(len(opt.curve) - 1, 0)  # updates applied before this session (resume)
+        self.report = RunReport(self)  # what pi2 status reads (learner/status.py)
+        self._status_key = keys.run_status(self.run_id)
 
     # --- callbacks (Zenoh threads) -------------------------------------------------------------
     def _on_result(self, sample: zenoh.Sample) -> None:
@@ -714,11 +718,13 @@ class DistributedLearner:
             self._drain_ready()  # what queued up behind the one event the last wait took counts before deadlines
             now = time.monotonic()
             for t in self.sched.expire(now):
+                self.report.missed_deadline(t.worker)
                 log.warning("worker %s missed its deadline for %d rollouts of update %d; reassigning",
                             t.worker, len(t.indices), self.sched.update)
             self._send_assignments(self.sched.assign(now), now)
             self._serve_checks(now)
             self._housekeeping(now)
+            self.report.refresh(force=False)
             if on_tick is not None:
                 on_tick()
             if self.sched.complete and self._checked():
@@ -955,6 +961,7 @@ class DistributedLearner:
                 raise Interrupted()
             if check is not None:
                 check()
+            self.report.refresh("waiting", force=False)
             self._drain(0.05)
 
     def run(self, *, on_update=None, on_tick=None, wait_workers: int = 0, wait_timeout: float = 30.0,
@@ -982,6 +989,8 @@ class DistributedLearner:
             decl.append(s.declare_subscriber(keys.all_results(self.run_id), guarded("result", log)(self._on_result)))
             decl.append(s.declare_queryable(keys.job(self.run_id), guarded("job query", log)(self._on_job_query)))
             decl.append(s.declare_queryable(keys.params(self.run_id), guarded("params query", log)(self._on_params_query)))
+            self.report.refresh("waiting")
+            decl.append(s.declare_queryable(self._status_key, guarded("status query", log)(self.report.reply)))
             decl.append(s.liveliness().declare_subscriber(keys.WORKERS, guarded("liveliness", log)(self._on_liveliness),
                                                           history=True))
             decl.append(s.liveliness().declare_token(keys.learner_token(self.run_id)))
@@ -1032,7 +1041,9 @@ class DistributedLearner:
                 self._queue_rollouts(b.update, rows)
                 self._unsent = self._snapshot()  # the state before the next ask
                 last_row = row
+                self.report.refresh()
             writer.flush()
+            self.report.refresh("done")
             final = self._batch.theta if self._batch is not None else getattr(self.opt, "theta", None)
             if final is not None:
                 np.save(cfg.out / "theta.npy", np.asarray(final, float))

@@ -9,6 +9,8 @@ share one router without seeing each other's traffic::
     pi2/v1/run/<run>/assign/<worker>          assignments to one worker (put)
     pi2/v1/run/<run>/result/<worker>          results and declines from one worker (put)
     pi2/v1/run/<run>/params                   queryable: explicit θ+ε of rollouts (foreign workers)
+    pi2/v1/status/worker/<worker>             queryable: the worker's status (pi2 status)
+    pi2/v1/status/run/<run>                   queryable: the run's status, answered by its learner
 
 Worker capabilities ride in the liveliness key itself (tokens carry no payload). Keys and names come
 from peers: parsing refuses anything malformed with :class:`InvalidName` only, and :func:`printable` is
@@ -202,3 +204,17 @@ def run_of(key: str) -> str | None:
         return None
     run = key[len(head):].split("/", 1)[0]
     return run if NAME_RE.match(run) else None
+
+
+# --- status (pi2 status; pi2_dist/protocol/status.py) ------------------------------------------------
+STATUS_ALL = f"{PREFIX}/status/**"  # what a status reader queries (it needs no other right)
+
+
+def worker_status(worker: str) -> str:
+    """Queryable of a worker's status."""
+    return f"{PREFIX}/status/worker/{check_name('worker id', worker)}"
+
+
+def run_status(run: str) -> str:
+    """Queryable of a run's status (its learner's)."""
+    return f"{PREFIX}/status/run/{check_name('run id', run)}"

@@ -33,7 +33,10 @@ from pi2_dist.protocol import codec, keys
 from pi2_dist.transport.session import BLOCK, guarded, make_config, open_session
 from pi2_dist.sim.execute import Stopwatch, report_rollouts
 
+from pi2_dist.protocol import status as status_msg
+
 from .fair import FairQueue
+from .status import Meter
 
 log = logging.getLogger("pi2.worker")
 
@@ -94,6 +97,7 @@ class Worker:
         self.stop = threading.Event()
         self.session: zenoh.Session | None = None
         self.executed = 0
+        self.meter = Meter()  # what pi2 status reads (worker/status.py)
 
     # --- callbacks (Zenoh threads): decode, validate, queue ------------------------------------
     def _oversized(self, payload, source: str) -> bool:
@@ -175,6 +179,18 @@ class Worker:
         if self.cfg.runs and a.run not in self.cfg.runs:
             return
         self._enqueue(a, "assign")
+
+    def status(self) -> status_msg.WorkerStatus:
+        rate, busy, runs = self.meter.window()
+        c = self.cfg
+        return status_msg.WorkerStatus(
+            v=1, worker=c.worker_id, kind=c.kind, host=socket.gethostname()[:253], threads=c.threads,
+            concurrency=c.concurrency, tasks=tuple(self.tasks), executed=self.executed, rollouts_per_s=rate,
+            busy=busy, queued=self.assignments.qsize(), runs=runs,
+            uptime_s=time.monotonic() - self.meter.started)
+
+    def _on_status_query(self, query: zenoh.Query) -> None:
+        query.reply(keys.worker_status(self.cfg.worker_id), status_msg.encode(self.status()))
 
     # --- main thread --------------------------------------------------------------------------
     def _job_for(self, a: codec.Assign):
@@ -306,6 +322,8 @@ class Worker:
             decl.append(s.declare_subscriber(keys.all_assign(cfg.worker_id), guarded("assign", log)(self._on_assign)))
             if self.robot is not None:  # learners' liveliness (stop the robot if one leaves), operator keys
                 decl.extend(self.robot.attach(s, cfg.worker_id))
+            decl.append(s.declare_queryable(keys.worker_status(cfg.worker_id),
+                                            guarded("status query", log)(self._on_status_query)))
             decl.append(s.liveliness().declare_token(self.token_key))
             log.info("worker %s up: %s, threads=%d, concurrency=%d, %d tasks", cfg.worker_id, cfg.kind, cfg.threads,
                      cfg.concurrency, len(self.tasks))
@@ -316,7 +334,9 @@ class Worker:
                     if self.robot is not None:
                         self.robot.idle()  # e.g. go home when the learner left
                     continue
+                t0, before = time.monotonic(), self.executed
                 self.handle(a)
+                self.meter.record(t0, time.monotonic(), self.executed - before, a.run)
         finally:
             for d in [*self._pubs.values(), *reversed(decl)]:
                 try:
