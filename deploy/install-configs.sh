@@ -2,9 +2,9 @@
 # Fill a secured Zenoh config template (deploy/zenoh/ROLE-secure.json5) for one role directory.
 #
 # Usage: deploy/install-configs.sh ROLEDIR [OUTDIR]
-#   ROLEDIR  one role directory made by deploy/make-certs.sh (DIR/router, DIR/learner or
-#            DIR/workers/ID) or a copy of it; its role is the certificate it holds (router.pem,
-#            learner.pem or worker.pem), its user and password are in its user and password files,
+#   ROLEDIR  one role directory made by deploy/make-certs.sh (DIR/router, DIR/learner, DIR/status
+#            or DIR/workers/ID) or a copy of it; its role is the certificate it holds (router.pem,
+#            learner.pem, status.pem or worker.pem), its user and password are in its user and password files,
 #            the router's access control in its acl.json5
 #   OUTDIR   where ROLE.json5 is written, mode 600 (default ROLEDIR)
 # The config names the files by ROLEDIR's absolute path, or by PI2_CERTS_PATH if set (the path the
@@ -23,8 +23,8 @@ if [[ -d "$SRC/router" && -d "$SRC/learner" ]]; then
     die "$SRC holds every role: give one role directory ($SRC/router, $SRC/learner or $SRC/workers/ID)"
 fi
 roles=()
-for r in router learner worker; do [[ ! -f "$SRC/$r.pem" ]] || roles+=("$r"); done
-[[ ${#roles[@]} -eq 1 ]] || die "$SRC must hold exactly one of router.pem, learner.pem, worker.pem (a make-certs.sh role directory)"
+for r in router learner status worker; do [[ ! -f "$SRC/$r.pem" ]] || roles+=("$r"); done
+[[ ${#roles[@]} -eq 1 ]] || die "$SRC must hold exactly one of router.pem, learner.pem, status.pem, worker.pem (a make-certs.sh role directory)"
 role="${roles[0]}"
 for f in ca.pem "$role.pem" "$role.key" user password; do
     [[ -f "$SRC/$f" ]] || die "$SRC/$f missing"
@@ -32,7 +32,7 @@ done
 user="$(cat "$SRC/user")"
 password="$(cat "$SRC/password")"
 case "$role" in
-    router|learner) [[ "$user" == "pi2-$role" ]] || die "$SRC/user is '$user', want pi2-$role" ;;
+    router|learner|status) [[ "$user" == "pi2-$role" ]] || die "$SRC/user is '$user', want pi2-$role" ;;
     worker) [[ "$user" =~ ^pi2-worker-[A-Za-z0-9_.-]{1,64}$ ]] || die "$SRC/user '$user' is not pi2-worker-ID" ;;
 esac
 # passwords from make-certs.sh are hex; refuse anything that would break the JSON5 string or sed

@@ -5,6 +5,8 @@
 #   router/            ca.pem, router.pem/.key (CN pi2-router), user, password, users.txt (every
 #                      user:password line), acl.json5 (the access control), router.json5
 #   learner/           ca.pem, learner.pem/.key (CN pi2-learner), user, password, learner.json5
+#   status/            ca.pem, status.pem/.key (CN pi2-status), user, password, status.json5 -- the
+#                      status reader (pi2 status --config status/status.json5) may only ask
 #   workers/ID/        ca.pem, worker.pem/.key (CN pi2-worker-ID), user (pi2-worker-ID), password,
 #                      worker.json5 -- worker ID may only publish results and tokens under its own id
 # ROLE.json5 is the role's ready Zenoh config (deploy/install-configs.sh), naming its files where
@@ -148,6 +150,7 @@ FORCE=""
 [[ ${#SAN_ARGS[@]} -eq 0 ]] || FORCE=force
 identity router router pi2-router "serverAuth,clientAuth" "$SANS" "$FORCE"
 identity learner learner pi2-learner clientAuth "DNS:pi2-learner"
+identity status status pi2-status clientAuth "DNS:pi2-status"
 for id in ${ADD[@]+"${ADD[@]}"}; do
     identity "workers/$id" worker "pi2-worker-$id" clientAuth ""
 done
@@ -160,7 +163,7 @@ rm -f ca.srl
 WORKERS=()  # every issued worker id, sorted byte-wise (as pi2_dist.transport.secure.CertFiles lists them)
 for d in workers/*/; do d="${d%/}"; WORKERS+=("${d#workers/}"); done
 if [[ ${#WORKERS[@]} -gt 0 ]]; then mapfile -t WORKERS < <(printf '%s\n' "${WORKERS[@]}" | sort); fi
-ROLE_DIRS=(router learner ${WORKERS[@]+"${WORKERS[@]/#/workers/}"})
+ROLE_DIRS=(router learner status ${WORKERS[@]+"${WORKERS[@]/#/workers/}"})
 for d in "${ROLE_DIRS[@]}"; do cp ca.pem "$d/ca.pem"; done
 
 # users.txt: every user:password (the router's dictionary); acl.json5: the rules of every worker
@@ -184,4 +187,4 @@ for d in "${ROLE_DIRS[@]}"; do
 done
 chmod 600 ca.key router/users.txt
 chmod 644 ca.pem
-echo "make-certs: $(pwd): router, learner, workers: ${WORKERS[*]:-none}${REVOKE[*]:+ (revoked: ${REVOKE[*]})}; configs name $INSTALL/"
+echo "make-certs: $(pwd): router, learner, status, workers: ${WORKERS[*]:-none}${REVOKE[*]:+ (revoked: ${REVOKE[*]})}; configs name $INSTALL/"

@@ -37,7 +37,7 @@ def _zget(conf: zenoh.Config, key: str):
 
 def test_zenoh_configs_parse_with_zenohs_parser():
     assert {p.name for p in ZENOH_FILES} == {f"{r}{s}.json5" for r in ("router", "learner", "worker")
-                                            for s in ("", "-secure")}
+                                            for s in ("", "-secure")} | {"status-secure.json5"}
     for p in ZENOH_FILES:
         conf = zenoh.Config.from_file(str(p))
         mode = _zget(conf, "mode")
@@ -102,7 +102,7 @@ def test_secured_router_acl_is_the_codes_acl():
     tls = _zget(conf, "transport/link/tls")
     assert tls["enable_mtls"] is True and tls["root_ca_certificate"].endswith("ca.pem")
     assert _zget(conf, "transport/auth/usrpwd/dictionary_file").endswith("users.txt")
-    for role in ("learner", "worker"):
+    for role in ("learner", "worker", "status"):
         c = zenoh.Config.from_file(str(DEPLOY / "zenoh" / f"{role}-secure.json5"))
         assert _zget(c, "transport/auth/usrpwd/user") == "@USER@"
         assert _zget(c, "transport/link/tls/connect_certificate").endswith(f"{role}.pem")
@@ -115,7 +115,7 @@ def _make_certs(d: Path, *args: str, **env: str) -> None:
 
 
 def _role_dirs(d: Path) -> list[Path]:
-    return [d / "router", d / "learner", *sorted((d / "workers").iterdir())]
+    return [d / "router", d / "learner", d / "status", *sorted((d / "workers").iterdir())]
 
 
 @pytest.mark.skipif(shutil.which("openssl") is None, reason="make-certs.sh needs openssl")
@@ -124,7 +124,7 @@ def test_install_configs_fills_every_placeholder(tmp_path):
     _make_certs(d, "--workers", "w1,w2", "DNS:router-a.lab")
     users = dict(ln.split(":", 1) for ln in (d / "router" / "users.txt").read_text().split())
     for rd in _role_dirs(d):
-        role = next(r for r in ("router", "learner", "worker") if (rd / f"{r}.pem").is_file())
+        role = next(r for r in ("router", "learner", "status", "worker") if (rd / f"{r}.pem").is_file())
         out = tmp_path / "etc" / rd.name
         p = subprocess.run(["bash", str(DEPLOY / "install-configs.sh"), str(rd), str(out)], capture_output=True,
                            text=True)
@@ -139,7 +139,7 @@ def test_install_configs_fills_every_placeholder(tmp_path):
         user = _zget(conf, "transport/auth/usrpwd/user")
         assert user == (rd / "user").read_text().strip()
         assert _zget(conf, "transport/auth/usrpwd/password") == users[user]
-    assert set(users) == {"pi2-router", "pi2-learner", "pi2-worker-w1", "pi2-worker-w2"}
+    assert set(users) == {"pi2-router", "pi2-learner", "pi2-status", "pi2-worker-w1", "pi2-worker-w2"}
     router = zenoh.Config.from_file(str(tmp_path / "etc" / "router" / "router.json5"))
     ref = zenoh.Config.from_json5(json.dumps({"access_control": acl_config(("w1", "w2"))}))
     assert _zget(router, "access_control") == _zget(ref, "access_control")

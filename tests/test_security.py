@@ -112,8 +112,16 @@ def test_acl_denies_by_default_and_names_every_rule():
     # each worker's subject is its certificate CN and its user, both pi2-worker-<id>
     (w1,) = [s for s in acl["subjects"] if s["id"] == "worker:w1"]
     assert w1["cert_common_names"] == w1["usernames"] == ["pi2-worker-w1"]
-    # without workers nobody but the learner and routers may do anything
-    assert {s["id"] for s in acl_config()["subjects"]} == {"learner", "router"}
+    # without workers nobody but the learner, the routers and the status reader may do anything
+    assert {s["id"] for s in acl_config()["subjects"]} == {"learner", "router", "status"}
+    # the status reader's rules only ask (query) and receive: nothing it could send changes a run
+    status = [r for r in acl["rules"] if r["id"].startswith("status-")]
+    assert {m for r in status if r["flows"] == ["ingress"] for m in r["messages"]} == {"query", "liveliness_query"}
+    for rid, key in [("status-ask", keys.run_status(RUN)), ("status-ask", keys.worker_status(W1)),
+                     ("learner-status", keys.run_status(RUN)), ("worker:w1:status", keys.worker_status(W1))]:
+        assert any(inc(p, key) for p in by[rid]), (rid, key)
+    for key in (keys.worker_status(W2), keys.run_status(RUN)):
+        assert not any(inc(p, key) for p in by["worker:w1:status"]), key
 
 
 def test_client_without_credentials_cannot_connect(net):
@@ -272,8 +280,9 @@ def test_secure_local_configs_are_valid_zenoh_configs(tmp_path):
         assert json.loads(conf.get_json("mode")) == ("router" if name == "router" else "client")
         assert path.stat().st_mode & 0o077 == 0
     assert (tmp_path / "certs" / "workers" / "local-0" / "worker.key").stat().st_mode & 0o077 == 0
-    assert CertFiles.load(tmp_path / "certs").passwords.keys() == {"pi2-learner", "pi2-router", "pi2-worker-local-0",
-                                                                    "pi2-worker-local-1"}
+    assert CertFiles.load(tmp_path / "certs").passwords.keys() == {"pi2-learner", "pi2-router", "pi2-status",
+                                                                    "pi2-worker-local-0", "pi2-worker-local-1"}
+    assert set(sc.files) == {"router", "learner", "status"}
     # a later call with fewer workers revokes the others (pi2 local --resume with fewer workers)
     sc = secure_local_configs(tmp_path, workers=("local-0",))
     assert sc.certs.workers == ("local-0",) and set(sc.worker_files) == {"local-0"}
@@ -359,4 +368,43 @@ def test_mixed_identity_connects_but_may_do_nothing(net):
         for d in decl:
             d.undeclare()
         for s in (learner, w, nobody):
+            s.close()
+
+
+def test_the_status_reader_may_ask_and_nothing_else(net):
+    """pi2-status gets the learner's and the workers' status replies; it cannot put a job, hold a
+    token or answer a query, and a worker cannot answer for a run's status or another worker's."""
+    certs, _, ep = net
+    learner = _open(client_config("learner", certs, connect=[ep]))
+    w1 = _open(client_config("worker", certs, connect=[ep], worker=W1))
+    reader = _open(client_config("status", certs, connect=[ep]))
+    jobs, tokens = Inbox(), Inbox()
+    decl = [learner.declare_queryable(keys.run_status(RUN), lambda q: q.reply(keys.run_status(RUN), b"run")),
+            w1.declare_queryable(keys.worker_status(W1), lambda q: q.reply(keys.worker_status(W1), b"w1")),
+            # a worker answering for a run, or for another worker: the router refuses both
+            w1.declare_queryable(keys.run_status("other"), lambda q: q.reply(keys.run_status("other"), b"forged")),
+            w1.declare_queryable(keys.worker_status(W2), lambda q: q.reply(keys.worker_status(W2), b"forged")),
+            learner.declare_subscriber(keys.ALL_JOBS, jobs),
+            learner.liveliness().declare_subscriber(keys.WORKERS, tokens)]
+    try:
+        time.sleep(0.5)
+        got = sorted(r.ok.payload.to_bytes() for k in (keys.STATUS_RUNS, keys.STATUS_WORKERS)
+                     for r in reader.get(k, target=zenoh.QueryTarget.ALL, consolidation=zenoh.ConsolidationMode.NONE,
+                                         timeout=2.0) if r.ok)
+        assert got == [b"run", b"w1"]
+        pub = reader.declare_publisher(keys.job(RUN), congestion_control=BLOCK)
+        decl.append(pub)
+        time.sleep(0.3)
+        pub.put(b"job-from-status")
+        decl.append(reader.liveliness().declare_token(keys.worker_prefix("ghost") + "/kind=sim/concurrency=1/tasks=x"))
+        decl.append(reader.declare_queryable(keys.job(RUN), lambda q: q.reply(keys.job(RUN), b"status-job")))
+        time.sleep(0.5)
+        assert jobs.got == [] and tokens.got == []
+        replies = [r.ok.payload.to_bytes() for r in
+                   w1.get(keys.job(RUN), consolidation=zenoh.ConsolidationMode.NONE, timeout=1.0) if r.ok]
+        assert replies == []
+    finally:
+        for d in decl:
+            d.undeclare()
+        for s in (learner, w1, reader):
             s.close()

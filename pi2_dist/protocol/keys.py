@@ -207,7 +207,11 @@ def run_of(key: str) -> str | None:
 
 
 # --- status (pi2 status; pi2_dist/protocol/status.py) ------------------------------------------------
-STATUS_ALL = f"{PREFIX}/status/**"  # what a status reader queries (it needs no other right)
+STATUS_ALL = f"{PREFIX}/status/**"  # everything a status reader may ask (it needs no other right)
+# what it queries: access control judges a query by its key expression, and a worker may only be
+# asked about itself, so runs and workers are asked apart (neither key includes the other's)
+STATUS_RUNS = f"{PREFIX}/status/run/*"
+STATUS_WORKERS = f"{PREFIX}/status/worker/*"
 
 
 def worker_status(worker: str) -> str:

@@ -3,8 +3,8 @@
 Every worker and every learner declares a queryable under ``pi2/v1/status/`` (``keys.worker_status``,
 ``keys.run_status``) and answers a query with one msgpack map: ``{"v": 1, "type": "worker_status" |
 "run_status", ...}``, fields as in :class:`WorkerStatus` and :class:`RunStatus`. A reader needs no
-write rights: it only sends queries (``get`` on ``pi2/v1/status/**``, target ALL, consolidation
-NONE). Replies come from peers, so they are decoded and checked like any message (types, ranges,
+write rights: it only sends queries (``get`` on ``pi2/v1/status/run/*`` and on
+``pi2/v1/status/worker/*``, target ALL, consolidation NONE). Replies come from peers, so they are decoded and checked like any message (types, ranges,
 lengths, names); a reply that fails is refused with a :class:`~pi2_dist.protocol.codec.CodecError`
 whose reason is ``status``. Status is advisory: nothing in a run depends on it.
 """

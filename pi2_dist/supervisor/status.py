@@ -1,6 +1,7 @@
 """``pi2 status``: the fleet at a glance, read from the status queryables of its workers and learners.
 
-One :func:`snapshot` sends a single query on ``pi2/v1/status/**`` (target ALL, consolidation NONE)
+One :func:`snapshot` sends two queries, ``pi2/v1/status/run/*`` and ``pi2/v1/status/worker/*``
+(target ALL, consolidation NONE; apart, as a secured router judges a query by its key expression),
 and lists the worker tokens on the network; each reply is decoded and checked
 (:mod:`pi2_dist.protocol.status`), and one whose key does not name the sender it describes is
 refused. A worker with a token but no status reply (an older or foreign worker) is listed with what
@@ -26,8 +27,9 @@ def snapshot(session: zenoh.Session, timeout: float = QUERY_TIMEOUT) -> dict:
     workers: dict[str, dict] = {}
     runs: dict[str, dict] = {}
     refused = 0
-    for reply in session.get(keys.STATUS_ALL, target=zenoh.QueryTarget.ALL,
-                             consolidation=zenoh.ConsolidationMode.NONE, timeout=timeout):
+    pending = [session.get(k, target=zenoh.QueryTarget.ALL, consolidation=zenoh.ConsolidationMode.NONE,
+                           timeout=timeout) for k in (keys.STATUS_RUNS, keys.STATUS_WORKERS)]
+    for reply in (r for replies in pending for r in replies):
         if reply.ok is None:
             continue
         try:

@@ -14,8 +14,10 @@ Three layers, each enough to keep a stranger out and all three on by default:
   has its own identity, bound to its worker id: worker ``<id>`` (certificate CN and user
   ``pi2-worker-<id>``) may publish only ``pi2/v1/run/*/result/<id>``, hold only liveliness tokens
   under ``pi2/v1/worker/<id>/**``, subscribe only to jobs and ``pi2/v1/run/*/assign/<id>``, and the
-  router delivers it no other worker's assignments. Routers (CN ``pi2-router``) relay everything
-  under ``pi2/v1/**``; nothing else is allowed to anyone.
+  router delivers it no other worker's assignments. Learners and workers answer status queries
+  (``pi2/v1/status/...``) about themselves only. The status reader (``pi2-status``, what ``pi2
+  status`` uses) may only ask: status queries and the worker tokens, no put, no token, no queryable.
+  Routers (CN ``pi2-router``) relay everything under ``pi2/v1/**``; nothing else is allowed to anyone.
 
 The rules follow the key layout of :mod:`pi2_dist.protocol.keys` (``pi2/v1/...``). Zenoh's ACL allows
 a message when an allow rule's key expression *includes* the message's key expression, so a worker
@@ -47,8 +49,8 @@ from typing import Any
 
 from pi2_dist.protocol.keys import PREFIX, InvalidName, check_name
 
-ROLES = ("learner", "worker")
-CN = {"learner": "pi2-learner", "router": "pi2-router"}
+ROLES = ("learner", "worker", "status")
+CN = {"learner": "pi2-learner", "router": "pi2-router", "status": "pi2-status"}
 USER = dict(CN)  # user names in users.txt equal the certificate common names
 WORKER_NAME = "pi2-worker-{}"  # certificate CN and user name of worker <id>
 # X.509 caps a common name at 64 characters (RFC 5280 ub-common-name; openssl refuses more), so a
@@ -70,6 +72,8 @@ K_RESULT = f"{RUN}/result/*"
 K_PARAMS = f"{RUN}/params"
 K_LEARNER = f"{RUN}/learner"
 K_WORKERS = f"{PREFIX}/worker/**"
+K_STATUS = f"{PREFIX}/status/**"
+K_RUN_STATUS = f"{PREFIX}/status/run/*"
 K_ALL = f"{PREFIX}/**"
 
 ALL_MESSAGES = ("put", "delete", "declare_subscriber", "query", "declare_queryable", "reply",
@@ -110,6 +114,9 @@ def worker_rules(worker: str) -> list[dict[str, Any]]:
         _rule(f"worker:{w}:token", "ingress", ("liveliness_token",), (f"{PREFIX}/worker/{w}/**",)),
         _rule(f"worker:{w}:listen", "ingress", ("declare_subscriber",), (f"{RUN}/assign/{w}",)),
         _rule(f"worker:{w}:receive", "egress", ("put",), (f"{RUN}/assign/{w}",)),
+        _rule(f"worker:{w}:status", "ingress", ("declare_queryable", "reply"), (f"{PREFIX}/status/worker/{w}",)),
+        # a status query names every worker (pi2/v1/status/worker/*): the ACL judges its key expression
+        _rule(f"worker:{w}:status-queries", "egress", ("query",), (f"{PREFIX}/status/worker/*",)),
     ]
 
 
@@ -129,6 +136,15 @@ def acl_rules(workers: Iterable[str] = ()) -> list[dict[str, Any]]:
         # router -> learner
         _rule("learner-receive", "egress", ("put",), (K_RESULT,)),
         _rule("learner-queries", "egress", ("query",), (K_JOB, K_PARAMS)),
+        # the learner answers status queries about its runs
+        _rule("learner-status", "ingress", ("declare_queryable", "reply"), (K_RUN_STATUS,)),
+        _rule("learner-status-queries", "egress", ("query",), (K_RUN_STATUS,)),
+        # the status reader asks, and may do nothing else
+        _rule("status-ask", "ingress", ("query",), (K_STATUS,)),
+        _rule("status-members", "ingress", ("liveliness_query",), (K_WORKERS,)),
+        _rule("status-replies", "egress", ("reply",), (K_STATUS,)),
+        _rule("status-see", "egress", ("declare_queryable",), (K_STATUS,)),
+        _rule("status-see-tokens", "egress", ("liveliness_token",), (K_WORKERS,)),
         _rule("learner-see", "egress", ("declare_subscriber", "declare_queryable"), (K_ALL,)),
         _rule("learner-see-tokens", "egress", ("liveliness_token",), (K_WORKERS, K_LEARNER)),
         # router <-> router: relays everything of the protocol (each router enforces its own clients)
@@ -173,10 +189,12 @@ def acl_config(workers: Iterable[str] = ()) -> dict[str, Any]:
         # a router dialling us authenticates with its password; one we dial only shows its
         # certificate (usrpwd is checked by the accepting side), so routers match by CN alone
         {"id": "router", "cert_common_names": [CN["router"]]},
+        {"id": "status", "cert_common_names": [CN["status"]], "usernames": [USER["status"]]},
     ]
     policies = [
         {"id": "learner", "rules": by("learner-"), "subjects": ["learner"]},
         {"id": "router", "rules": by("router-"), "subjects": ["router"]},
+        {"id": "status", "rules": by("status-"), "subjects": ["status"]},
     ]
     if ids:
         subjects += [{"id": f"worker:{w}", "cert_common_names": [worker_name(w)], "usernames": [worker_name(w)]}
@@ -194,6 +212,7 @@ class CertFiles:
 
         DIR/router/          ca.pem router.pem router.key user password users.txt acl.json5 router.json5
         DIR/learner/         ca.pem learner.pem learner.key user password learner.json5
+        DIR/status/          ca.pem status.pem status.key user password status.json5 (pi2 status)
         DIR/workers/<id>/    ca.pem worker.pem worker.key user password worker.json5
 
     ``passwords`` maps every user of ``router/users.txt`` to its password; ``workers`` are the ids
@@ -209,8 +228,8 @@ class CertFiles:
             if worker is None:
                 raise ValueError("a worker's files need its worker id")
             return self.directory / "workers" / check_worker_id(worker)
-        if role not in ("router", "learner"):
-            raise ValueError(f"role must be router, learner or worker, got {role!r}")
+        if role not in ("router", "learner", "status"):
+            raise ValueError(f"role must be router, learner, status or worker, got {role!r}")
         return self.directory / role
 
     def pem(self, role: str, worker: str | None = None) -> str:
@@ -322,12 +341,12 @@ def router_config(certs: CertFiles, *, listen: list[str], connect: list[str] = (
 
 
 def client_config(role: str, certs: CertFiles, *, connect: list[str], worker: str | None = None) -> dict[str, Any]:
-    """A learner or worker client of a secured router (its certificate, user and password).
-    A worker's identity is that of its worker id ``worker``."""
+    """A learner, worker or status-reader client of a secured router (its certificate, user and
+    password). A worker's identity is that of its worker id ``worker``."""
     if role not in ROLES:
         raise ValueError(f"role must be one of {ROLES}, got {role!r}")
     if (role == "worker") != (worker is not None):
-        raise ValueError("a worker's config needs its worker id (worker=...), a learner's takes none")
+        raise ValueError("a worker's config needs its worker id (worker=...), a learner's or status reader's none")
     return {
         "mode": "client",
         "connect": {"endpoints": list(connect)},
@@ -361,7 +380,8 @@ def secure_local_configs(workdir: Path, *, workers: Sequence[str] = (), host: st
     with one identity per worker id in ``workers``.
 
     Writes ``workdir/certs/`` (make-certs.sh) and ``workdir/router.json5``, ``workdir/learner.json5``,
-    ``workdir/workers/<id>.json5`` (mode 600: they hold passwords). ``port`` defaults to a free one.
+    ``workdir/status.json5`` (``pi2 status --config``), ``workdir/workers/<id>.json5`` (mode 600: they
+    hold passwords). ``port`` defaults to a free one.
     Workers issued earlier in ``workdir`` and not listed now are revoked.
     """
     from .session import free_port
@@ -381,11 +401,14 @@ def secure_local_configs(workdir: Path, *, workers: Sequence[str] = (), host: st
     (workdir / "workers").mkdir(mode=0o700, exist_ok=True)
     for w in stale:
         (workdir / "workers" / f"{w}.json5").unlink(missing_ok=True)
-    paths = {"router": workdir / "router.json5", "learner": workdir / "learner.json5"}
+    status = client_config("status", certs, connect=[endpoint])
+    paths = {"router": workdir / "router.json5", "learner": workdir / "learner.json5",
+             "status": workdir / "status.json5"}
     paths.update({f"worker:{w}": workdir / "workers" / f"{w}.json5" for w in ids})
-    for name, conf in (("router", router), ("learner", learner), *((f"worker:{w}", c) for w, c in confs.items())):
+    for name, conf in (("router", router), ("learner", learner), ("status", status),
+                       *((f"worker:{w}", c) for w, c in confs.items())):
         _write_private(paths[name], json.dumps(conf, indent=2) + "\n")  # holds a password
-    files = {"router": paths["router"], "learner": paths["learner"]}
+    files = {"router": paths["router"], "learner": paths["learner"], "status": paths["status"]}
     return SecureConfigs(endpoint, router, learner, confs, files, {w: paths[f"worker:{w}"] for w in ids}, certs)
 
 
