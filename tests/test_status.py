@@ -112,10 +112,10 @@ def test_the_live_view_refreshes_in_a_terminal(fleet):
         def updates(text: str) -> dict[str, int]:
             out = {}
             for line in text.splitlines():
-                cells = [c.strip() for c in line.replace("┃", "│").split("│")]
+                cells = line.split()
                 for run in runs:
                     if run in cells:
-                        done = [c for c in cells if "/100000" in c]
+                        done = [c for c in cells if c.endswith("/100000")]
                         if done:
                             out[run] = int(done[0].split("/")[0])
             return out

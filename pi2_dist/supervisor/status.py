@@ -92,35 +92,37 @@ def _num(x, fmt: str, none: str = "—") -> str:
 
 
 def render(snap: dict):
-    """The snapshot as two rich tables (workers, runs) in one renderable."""
+    """The snapshot as two rich tables (workers, runs) in one renderable; fits 80 columns for a
+    handful of runs (longer names are cut with an ellipsis)."""
     from rich.console import Group
     from rich.table import Table
     from rich.text import Text
 
-    wt = Table(title=f"workers ({len(snap['workers'])})", title_justify="left", expand=False)
-    for col, just in (("worker", "left"), ("kind", "left"), ("host", "left"), ("threads", "right"),
-                      ("conc.", "right"), ("tasks", "left"), ("rollouts/s", "right"), ("busy", "right"),
-                      ("queued", "right"), ("missed", "right"), ("serving", "left"), ("trust", "left")):
-        wt.add_column(col, justify=just, no_wrap=col != "tasks")
+    wt = Table(title=f"workers ({len(snap['workers'])})", title_justify="left", box=None, pad_edge=False)
+    for col, just in (("worker", "left"), ("kind", "left"), ("thr", "right"), ("rollouts/s", "right"),
+                      ("busy", "right"), ("queue", "right"), ("missed", "right"), ("serving", "left"),
+                      ("trust", "left")):
+        wt.add_column(col, justify=just, no_wrap=True, overflow="ellipsis",
+                      min_width=None if col in ("worker", "serving") else len(col))
     for w in snap["workers"]:
-        trust = ("quarantined by " + ",".join(w["quarantined"]) if w["quarantined"]
-                 else "probation in " + ",".join(w["probation"]) if w["probation"] else "")
-        tasks = ",".join(w["tasks"])
-        wt.add_row(w["worker"], w["kind"], w["host"] or "—", _num(w["threads"], "d"), str(w["concurrency"]),
-                   tasks if len(tasks) <= 40 else f"{len(w['tasks'])} tasks", _num(w["rollouts_per_s"], ".1f"),
-                   _num(None if w["busy"] is None else 100 * w["busy"], ".0f") + ("%" if w["busy"] is not None else ""),
+        trust = ("quarantined" if w["quarantined"] else "probation" if w["probation"] else
+                 "?" if w["status"] != "up" else "ok")
+        name = w["worker"] if not w["host"] else f"{w['worker']}@{w['host']}"
+        busy = "—" if w["busy"] is None else f"{100 * w['busy']:.0f}%"
+        wt.add_row(name, w["kind"], _num(w["threads"], "d"), _num(w["rollouts_per_s"], ".1f"), busy,
                    _num(w["queued"], "d"), str(w["missed"]), ",".join(w["serving"]) or "—", trust)
-    rt = Table(title=f"runs ({len(snap['runs'])})", title_justify="left", expand=False)
-    for col, just in (("run", "left"), ("task", "left"), ("updater", "left"), ("state", "left"),
-                      ("update", "right"), ("cost", "right"), ("σ", "right"), ("via [cm]", "right"),
-                      ("rollouts/s", "right"), ("workers", "right"), ("reassigned", "right"), ("ETA", "right")):
-        rt.add_column(col, justify=just, no_wrap=True)
+    rt = Table(title=f"runs ({len(snap['runs'])})", title_justify="left", box=None, pad_edge=False)
+    for col, just in (("run", "left"), ("task", "left"), ("updater", "left"), ("update", "right"),
+                      ("cost", "right"), ("via cm", "right"), ("rollouts/s", "right"), ("workers", "right"),
+                      ("ETA", "right")):
+        rt.add_column(col, justify=just, no_wrap=True, overflow="ellipsis",
+                      min_width=None if col in ("run", "task") else len(col))
     for r in snap["runs"]:
-        eta = "—" if r["eta_s"] is None else f"{r['eta_s']:.0f} s" if r["eta_s"] < 600 else f"{r['eta_s'] / 60:.0f} min"
-        rt.add_row(r["run"], r["task"], r["algo"], r["state"], f"{r['update']}/{r['updates']}",
-                   _num(r["cost"], ".4g"), _num(r["sigma"], ".3g"),
+        eta = ("done" if r["state"] == "done" else "waiting" if r["state"] == "waiting" else "—"
+               if r["eta_s"] is None else f"{r['eta_s']:.0f} s" if r["eta_s"] < 600 else f"{r['eta_s'] / 60:.0f} min")
+        rt.add_row(r["run"], r["task"], r["algo"], f"{r['update']}/{r['updates']}", _num(r["cost"], ".4g"),
                    _num(None if r["via_error"] is None else 100 * r["via_error"], ".2f"),
-                   _num(r["rollouts_per_s"], ".0f"), str(len(r["workers"])), str(r["reassigned"]), eta)
+                   _num(r["rollouts_per_s"], ".0f"), str(len(r["workers"])), eta)
     foot = Text(time.strftime("%H:%M:%S", time.localtime(snap["time"]))
                 + (f"  ({snap['refused']} status replies refused)" if snap["refused"] else ""), style="dim")
-    return Group(wt, rt, foot)
+    return Group(wt, Text(""), rt, foot)
