@@ -30,9 +30,11 @@ def _status(ep: str) -> dict:
     return json.loads(p.stdout)
 
 
-@pytest.fixture
-def fleet(tmp_path):
-    """A router (this process), workers w1 (threads 2) and w2, and two runs: pi2 and pibb."""
+@pytest.fixture(scope="module")
+def fleet(tmp_path_factory):
+    """A router (this process), workers w1 (threads 2) and w2, and two runs: pi2 and pibb (shared by
+    the tests of this module: the runs are long, the tests only read them)."""
+    tmp_path = tmp_path_factory.mktemp("status")
     ep = f"tcp/127.0.0.1:{free_port()}"
     router = zenoh.open(make_config("router", listen=[ep]))
     env = dict(os.environ, PYTHONUNBUFFERED="1")
