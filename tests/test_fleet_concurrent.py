@@ -8,8 +8,11 @@ from __future__ import annotations
 
 import csv
 import json
+import os
+import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -101,3 +104,26 @@ def test_bad_fleet_flags_are_one_line_errors_before_anything_runs(tmp_path, args
                         "--out", str(out), *args], capture_output=True, text=True, timeout=60)
     assert p.returncode == 2 and says in p.stderr and len(p.stderr.strip().splitlines()) == 1, p.stderr
     assert not out.exists()
+
+
+def test_ctrl_c_stops_every_concurrent_run_and_the_fleet(tmp_path):
+    """SIGINT to a concurrent comparison: the learners stop at their next tick with their checkpoints,
+    the workers and router go, and the command ends (130) instead of running the other runs out."""
+    out = tmp_path / "cmp"
+    p = subprocess.Popen([*PI2, "compare", "--task", KIN, "--algos", "pi2", "--seeds", "3", "--updates", "100000",
+                          "--local-workers", "1", "--concurrent", "3", "--out", str(out), "--no-plots"],
+                         stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env=dict(os.environ, PYTHONUNBUFFERED="1"))
+    try:
+        deadline = time.monotonic() + 90
+        curves = [out / "pi2" / f"seed{s}" / "rollouts.csv" for s in range(3)]
+        while not all(c.is_file() and len(c.read_text().splitlines()) > 20 for c in curves):
+            assert p.poll() is None and time.monotonic() < deadline, p.stderr.read().decode() if p.poll() else "slow"
+            time.sleep(0.2)
+        p.send_signal(signal.SIGINT)
+        assert p.wait(60) == 130
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.wait()
+    for s in range(3):
+        assert (out / "pi2" / f"seed{s}" / "checkpoint.npz").is_file()

@@ -131,3 +131,17 @@ def test_a_real_worker_process_serves_a_second_run_before_a_flooding_runs_backlo
         proc.terminate()
         proc.wait(30)
         router.close()
+
+
+def test_a_full_queue_makes_room_by_dropping_the_flooding_runs_newest():
+    q = FairQueue(4)
+    for k in range(4):
+        assert q.put_nowait("flood", k) is None
+    assert q.put_nowait("quiet", "q0") == 3  # the flooder's newest goes, the quiet run's one is queued
+    assert q.put_nowait("quiet", "q1") == 2
+    with pytest.raises(Full):  # now both have two waiting: a third of either is refused
+        q.put_nowait("quiet", "q2")
+    with pytest.raises(Full):
+        q.put_nowait("flood", 9)
+    assert q.qsize() == 4
+    assert [q.get_nowait() for _ in range(4)] == [0, "q0", 1, "q1"]

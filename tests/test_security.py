@@ -384,25 +384,33 @@ def test_the_status_reader_may_ask_and_nothing_else(net):
             # a worker answering for a run, or for another worker: the router refuses both
             w1.declare_queryable(keys.run_status("other"), lambda q: q.reply(keys.run_status("other"), b"forged")),
             w1.declare_queryable(keys.worker_status(W2), lambda q: q.reply(keys.worker_status(W2), b"forged")),
-            learner.declare_subscriber(keys.ALL_JOBS, jobs),
-            learner.liveliness().declare_subscriber(keys.WORKERS, tokens)]
+            w1.declare_subscriber(keys.ALL_JOBS, jobs),  # a worker may receive jobs: the reader's must not come
+            learner.liveliness().declare_subscriber(keys.WORKERS, tokens),
+            learner.declare_queryable(keys.job(RUN), lambda q: q.reply(keys.job(RUN), b"learner-job")),
+            learner.declare_queryable(keys.params(RUN), lambda q: q.reply(keys.params(RUN), b"learner-theta"))]
     try:
-        time.sleep(0.5)
-        got = sorted(r.ok.payload.to_bytes() for k in (keys.STATUS_RUNS, keys.STATUS_WORKERS)
-                     for r in reader.get(k, target=zenoh.QueryTarget.ALL, consolidation=zenoh.ConsolidationMode.NONE,
-                                         timeout=2.0) if r.ok)
-        assert got == [b"run", b"w1"]
+        def ask(session, key):
+            return sorted(r.ok.payload.to_bytes() for r in session.get(
+                key, target=zenoh.QueryTarget.ALL, consolidation=zenoh.ConsolidationMode.NONE, timeout=2.0) if r.ok)
+
+        deadline = time.monotonic() + 20  # declarations reach the router in their own time
+        while (got := ask(reader, keys.STATUS_RUNS) + ask(reader, keys.STATUS_WORKERS)) != [b"run", b"w1"]:
+            assert time.monotonic() < deadline and all(g in (b"run", b"w1") for g in got), got
+            time.sleep(0.2)
+        # the control: a worker gets the learner's job; the reader may not read jobs or θ
+        assert ask(w1, keys.job(RUN)) == [b"learner-job"]
+        assert ask(reader, keys.job(RUN)) == [] and ask(reader, keys.params(RUN)) == []
         pub = reader.declare_publisher(keys.job(RUN), congestion_control=BLOCK)
         decl.append(pub)
         time.sleep(0.3)
         pub.put(b"job-from-status")
         decl.append(reader.liveliness().declare_token(keys.worker_prefix("ghost") + "/kind=sim/concurrency=1/tasks=x"))
         decl.append(reader.declare_queryable(keys.job(RUN), lambda q: q.reply(keys.job(RUN), b"status-job")))
-        time.sleep(0.5)
-        assert jobs.got == [] and tokens.got == []
-        replies = [r.ok.payload.to_bytes() for r in
-                   w1.get(keys.job(RUN), consolidation=zenoh.ConsolidationMode.NONE, timeout=1.0) if r.ok]
-        assert replies == []
+        learner.put(keys.job(RUN), b"job-from-learner", congestion_control=BLOCK)  # the control, sent last
+        assert jobs.wait(1) == [(keys.job(RUN), b"job-from-learner")]
+        time.sleep(0.3)
+        assert jobs.got == [(keys.job(RUN), b"job-from-learner")] and tokens.got == []
+        assert ask(w1, keys.job(RUN)) == [b"learner-job"]  # the reader's job queryable never answers
     finally:
         for d in decl:
             d.undeclare()

@@ -171,7 +171,8 @@ def test_a_forged_or_mislabelled_status_reply_is_refused_and_counted():
 
 
 @pytest.mark.parametrize("field, value", [("busy", 1.5), ("rollouts_per_s", float("nan")), ("worker", "a/b"),
-                                          ("threads", 0), ("kind", "drone")])
+                                          ("threads", 0), ("kind", "drone"), ("worker", "w\n"),
+                                          ("host", "a[/]b"), ("host", "\x1b]0;pwned\x07")])
 def test_the_status_decoder_refuses_out_of_range_fields(field, value):
     d = {"v": 1, "type": "worker_status", "worker": "w", "kind": "sim", "host": "h", "threads": 1, "concurrency": 1,
          "tasks": [], "executed": 0, "rollouts_per_s": 0.0, "busy": 0.0, "queued": 0, "runs": [], "uptime_s": 0.0}
@@ -186,3 +187,16 @@ def test_bad_flags_are_one_line_errors():
     assert p.returncode == 2 and "do not go together" in p.stderr
     p = subprocess.run([*PI2, "status", "--connect", "udp/x"], capture_output=True, text=True, timeout=60)
     assert p.returncode == 2 and len(p.stderr.strip().splitlines()) == 1
+
+
+def test_a_huge_fleets_run_status_is_cut_to_fit_and_still_decodes():
+    names = tuple(f"worker-{k:057d}" for k in range(st.MAX_LISTED))  # 64 characters each
+    big = st.RunStatus(v=1, run="r", task=KIN, algo="pi2", state="running", update=1, updates=2, rollouts=3,
+                       elapsed_s=1.0, eta_s=1.0, cost=1.0, sigma=1.0, via_error=None, workers=names,
+                       missed={n: 1 for n in names}, probation=names, quarantined=(), reassigned=0,
+                       rollouts_per_s=1.0)
+    assert len(st.encode(big)) > st.MAX_STATUS_BYTES  # as built, a reader would refuse it
+    data = st.fit(big)
+    assert len(data) <= st.MAX_STATUS_BYTES
+    m = st.decode(data)
+    assert 0 < len(m.workers) < len(names) and m.workers == names[: len(m.workers)] and m.update == 1

@@ -98,6 +98,18 @@ class ServiceExecutor:
         self.connect = tuple(connect)
         self._procs: list = []
         self.endpoint: str | None = None
+        self._live: set = set()  # the learners running now (several, from run_concurrent's threads)
+        self._lock = threading.Lock()
+        self._stopping = False
+
+    def stop_all(self) -> None:
+        """Stop every learner running now and any started later (Ctrl-C, or another run failed): each
+        ends at its next tick with its checkpoint kept."""
+        with self._lock:
+            self._stopping = True
+            live = list(self._live)
+        for learner in live:
+            learner.stop()
 
     def __enter__(self) -> "ServiceExecutor":
         import multiprocessing as mp
@@ -140,7 +152,16 @@ class ServiceExecutor:
                             connect=list(self.connect) or [self.endpoint], algo=opt.algo, reuse=opt.n_reuse,
                             noise=opt.noise_mode, annealing=opt.annealing,
                             run_id=f"cmp-{opt.algo}-s{opt.seed}-{secrets.token_hex(3)}", progress=False)
-        return DistributedLearner(cfg, task, opt).run(wait_workers=self.workers or 1)
+        learner = DistributedLearner(cfg, task, opt)
+        with self._lock:
+            if self._stopping:
+                raise _NotStarted()
+            self._live.add(learner)
+        try:
+            return learner.run(wait_workers=self.workers or 1)
+        finally:
+            with self._lock:
+                self._live.discard(learner)
 
 
 def algo_settings(cfg: CompareConfig, algo: str) -> dict:
@@ -195,7 +216,9 @@ def run_concurrent(executor: Executor, specs: Sequence[RunSpec], *, concurrent: 
     """Run ``specs`` with up to ``concurrent`` at once (threads; the service's learners spend most of
     their time waiting on the workers); returns their :func:`run_one` results in the order of
     ``specs``. ``on_done(spec, result)`` is called as each run ends (from this thread). The first run
-    that raises stops the others from starting; those already running finish, then it is raised."""
+    that raises, or Ctrl-C, stops the others: none starts any more, and those running are stopped
+    (``executor.stop_all()``, where the executor has it: each keeps its checkpoint); then the first
+    error is raised."""
     if concurrent < 1:
         raise ValueError(f"concurrent must be >= 1, got {concurrent}")
     tasks: dict[str, Task] = {}
@@ -222,7 +245,9 @@ def run_concurrent(executor: Executor, specs: Sequence[RunSpec], *, concurrent: 
             raise
 
     first: BaseException | None = None
-    with ThreadPoolExecutor(max_workers=min(concurrent, len(specs)), thread_name_prefix="pi2-run") as pool:
+    stop_all = getattr(executor, "stop_all", None)
+    pool = ThreadPoolExecutor(max_workers=min(concurrent, len(specs)), thread_name_prefix="pi2-run")
+    try:
         pending = {pool.submit(one, i): i for i in range(len(specs))}
         while pending:
             done, _ = wait(pending, return_when=FIRST_COMPLETED)
@@ -235,6 +260,15 @@ def run_concurrent(executor: Executor, specs: Sequence[RunSpec], *, concurrent: 
                         on_done(specs[i], results[i])
                 elif first is None and not isinstance(e, _NotStarted):
                     first = e
+                    if stop_all is not None:
+                        stop_all()
+    except BaseException:  # Ctrl-C in the wait: stop the runs, then let it through
+        failed.set()
+        if stop_all is not None:
+            stop_all()
+        raise
+    finally:
+        pool.shutdown(wait=True, cancel_futures=True)
     if first is not None:
         raise first
     return results  # type: ignore[return-value]

@@ -67,14 +67,16 @@ def run_sweep(cfg: SweepConfig, *, executor: Executor | None = None,
                 return run_sweep(cfg, executor=ex, log=log)
         executor = inprocess_executor
     registry.make(cfg.task)
+    if len(set(cfg.alphas)) != len(cfg.alphas) or len(set(cfg.steps)) != len(cfg.steps):
+        raise ValueError("the grid's learning rates and step rules must each be given once")
     service = cfg.local_workers > 0 or bool(cfg.connect)
     grid = [(step, alpha) for step in cfg.steps for alpha in cfg.alphas]
     specs = [RunSpec(cfg.task, cfg.algo, s,
                      # a learner writes a run directory; in-process runs keep nothing
-                     cfg.out / "runs" / f"{step}-alpha{alpha:g}" / f"seed{s}" if service else None,
+                     cfg.out / "runs" / f"{g:02d}-{step}-alpha{alpha:g}" / f"seed{s}" if service else None,
                      dict(n_updates=cfg.updates, n_rollouts=cfg.rollouts, n_reuse=0, noise_mode=cfg.noise,
                           annealing=cfg.annealing, alpha=float(alpha), step=step))
-             for step, alpha in grid for s in cfg.seeds]
+             for g, (step, alpha) in enumerate(grid) for s in cfg.seeds]
     n = len(cfg.seeds)
     finished: dict[int, dict] = {}
     by_point: dict[int, dict] = {}

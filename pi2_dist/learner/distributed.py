@@ -932,6 +932,7 @@ class DistributedLearner:
         every CHECKPOINT_EVERY s, slow updates such as a robot's each at once) and ``on_update``
         (progress) runs. Should the run stop before, the ``finally`` of :meth:`run` submits the checkpoint."""
         self._submit(writer)
+        self.report.refresh()
         if on_update is not None:
             on_update(row, self)
 
@@ -1041,7 +1042,6 @@ class DistributedLearner:
                 self._queue_rollouts(b.update, rows)
                 self._unsent = self._snapshot()  # the state before the next ask
                 last_row = row
-                self.report.refresh()
             writer.flush()
             self.report.refresh("done")
             final = self._batch.theta if self._batch is not None else getattr(self.opt, "theta", None)

@@ -8,10 +8,13 @@ reads state that is being changed.
 
 from __future__ import annotations
 
+import logging
 import time
 from collections import Counter
 
 from pi2_dist.protocol import status as st
+
+log = logging.getLogger("pi2.learner")
 
 REFRESH_EVERY = 1.0  # seconds between snapshots while an update runs
 
@@ -21,17 +24,30 @@ class RunReport:
         self.learner = learner
         self.missed: Counter[str] = Counter()  # missed deadlines per worker, this session of the run
         self._bytes: bytes | None = None
+        self._failed = False
         self._at = 0.0
         self._rollouts_at: list[tuple[float, int]] = []  # (monotonic time, rollouts run), the last few
 
     def missed_deadline(self, worker: str) -> None:
-        self.missed[worker] += 1
+        if worker in self.missed or len(self.missed) < 4 * st.MAX_LISTED:  # bounded under a flood of ids
+            self.missed[worker] += 1
 
     def refresh(self, state: str = "running", *, force: bool = True) -> None:
+        """A new snapshot (at most every REFRESH_EVERY s unless ``force``). Status is advisory: a
+        failure here is logged once and never stops the run."""
         now = time.monotonic()
         if not force and now - self._at < REFRESH_EVERY:
             return
         self._at = now
+        try:
+            self._bytes = self._build(state, now)
+        except Exception:
+            if not self._failed:
+                log.exception("run %s: its status could not be built (pi2 status will not show it)",
+                              self.learner.run_id)
+            self._failed = True
+
+    def _build(self, state: str, now: float) -> bytes:
         L = self.learner
         cfg = L.cfg
         curve = L.opt.curve
@@ -46,6 +62,7 @@ class RunReport:
         eta = None if pace is None or state == "done" else pace * max(cfg.updates - done, 0)
         v = L.verifier
         standing = list(v.standing.items())
+        worst = self.missed.most_common(st.MAX_LISTED)  # the workers that missed most, when there are more
         snap = st.RunStatus(
             v=1, run=L.run_id, task=L.task.name, algo=cfg.algo, state=state, update=done, updates=cfg.updates,
             rollouts=int(row.rollouts) if row is not None else 0, elapsed_s=max(elapsed, 0.0),
@@ -53,11 +70,11 @@ class RunReport:
             sigma=st.finite_or_none(row.sigma if row else None),
             via_error=st.finite_or_none(row.metrics.get("via_error") if row else None),
             workers=tuple(sorted(L.sched.workers))[: st.MAX_LISTED],
-            missed=dict(sorted(self.missed.items())[: st.MAX_LISTED]),
+            missed=dict(sorted(worst)),
             probation=tuple(sorted(w for w, s in standing if not s.trusted and not s.quarantined))[: st.MAX_LISTED],
             quarantined=tuple(sorted(w for w, s in standing if s.quarantined))[: st.MAX_LISTED],
             reassigned=L.sched.stats.reassigned, rollouts_per_s=max(rate, 0.0))
-        self._bytes = st.encode(snap)
+        return st.fit(snap)
 
     def reply(self, query) -> None:
         data = self._bytes

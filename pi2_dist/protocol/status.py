@@ -18,19 +18,19 @@ import msgspec
 from msgspec import Meta, Struct
 
 from .codec import CodecError
-from .keys import KINDS, MAX_TASKS, NAME_RE
+from .keys import KINDS, MAX_TASKS
 
 STATUS_VERSION = 1
 MAX_STATUS_BYTES = 256 << 10  # one reply; a fleet of 1,000 workers' ids in a run's status is ~70 KiB
 MAX_LISTED = 4096  # workers named in one run's status
 
-Name = Annotated[str, Meta(pattern=NAME_RE.pattern)]
+Name = Annotated[str, Meta(pattern=r"^[A-Za-z0-9_.\-]{1,64}\Z")]  # the protocol's names, no trailing newline
 Count = Annotated[int, Meta(ge=0, le=(1 << 63) - 1)]
 Seconds = Annotated[float, Meta(ge=0.0, le=1e12)]  # NaN fails the bounds
 Rate = Annotated[float, Meta(ge=0.0, le=1e9)]
 Share = Annotated[float, Meta(ge=0.0, le=1.0)]
 Value = Annotated[float, Meta(ge=-1e300, le=1e300)]  # a cost or metric: finite
-Host = Annotated[str, Meta(max_length=253)]
+Host = Annotated[str, Meta(pattern=r"^[A-Za-z0-9_.\-]{0,253}\Z")]  # a host name, nothing a terminal acts on
 Names = Annotated[tuple[Name, ...], Meta(max_length=MAX_LISTED)]
 
 
@@ -99,6 +99,23 @@ def decode(data: bytes) -> Status:
         return _decoder.decode(data)
     except msgspec.DecodeError as e:  # ValidationError is a DecodeError
         raise CodecError("status", str(e)[:200]) from None
+
+
+def fit(msg: Status) -> bytes:
+    """``msg`` encoded so that a reader accepts it: the lists of workers are halved until the reply
+    fits :data:`MAX_STATUS_BYTES` (a huge fleet's run status names the first ones), and the bytes are
+    decoded once as a reader would; what fails is :class:`CodecError` for the caller to log."""
+    data = encode(msg)
+    while len(data) > MAX_STATUS_BYTES and isinstance(msg, RunStatus):
+        cut = {k: getattr(msg, k) for k in ("workers", "probation", "quarantined")}
+        if not any(cut.values()) and not msg.missed:
+            break  # nothing left to cut: decode() says what is too big
+        cut = {k: v[: len(v) // 2] for k, v in cut.items()}
+        missed = dict(list(msg.missed.items())[: len(msg.missed) // 2])
+        msg = msgspec.structs.replace(msg, missed=missed, **cut)
+        data = encode(msg)
+    decode(data)
+    return data
 
 
 def finite_or_none(x) -> float | None:

@@ -20,6 +20,7 @@ from pi2_dist.protocol import status as st
 from pi2_dist.protocol.codec import CodecError
 
 QUERY_TIMEOUT = 2.0
+MAX_REPLIES = 8192  # replies buffered per query (a FIFO channel: Zenoh waits when it is full)
 
 
 def snapshot(session: zenoh.Session, timeout: float = QUERY_TIMEOUT) -> dict:
@@ -27,12 +28,15 @@ def snapshot(session: zenoh.Session, timeout: float = QUERY_TIMEOUT) -> dict:
     workers: dict[str, dict] = {}
     runs: dict[str, dict] = {}
     refused = 0
-    pending = [session.get(k, target=zenoh.QueryTarget.ALL, consolidation=zenoh.ConsolidationMode.NONE,
-                           timeout=timeout) for k in (keys.STATUS_RUNS, keys.STATUS_WORKERS)]
+    pending = [session.get(k, zenoh.handlers.FifoChannel(MAX_REPLIES), target=zenoh.QueryTarget.ALL,
+                           consolidation=zenoh.ConsolidationMode.NONE, timeout=timeout)
+               for k in (keys.STATUS_RUNS, keys.STATUS_WORKERS)]
     for reply in (r for replies in pending for r in replies):
         if reply.ok is None:
             continue
         try:
+            if len(reply.ok.payload) > st.MAX_STATUS_BYTES:  # told from its length, before a copy
+                raise CodecError("status", f"status reply of {len(reply.ok.payload)} bytes")
             m = st.decode(reply.ok.payload.to_bytes())
             if isinstance(m, st.WorkerStatus):
                 if str(reply.ok.key_expr) != keys.worker_status(m.worker):
@@ -109,8 +113,8 @@ def render(snap: dict):
                  "?" if w["status"] != "up" else "ok")
         name = w["worker"] if not w["host"] else f"{w['worker']}@{w['host']}"
         busy = "—" if w["busy"] is None else f"{100 * w['busy']:.0f}%"
-        wt.add_row(name, w["kind"], _num(w["threads"], "d"), _num(w["rollouts_per_s"], ".1f"), busy,
-                   _num(w["queued"], "d"), str(w["missed"]), ",".join(w["serving"]) or "—", trust)
+        wt.add_row(*map(Text, (name, w["kind"], _num(w["threads"], "d"), _num(w["rollouts_per_s"], ".1f"), busy,
+                               _num(w["queued"], "d"), str(w["missed"]), ",".join(w["serving"]) or "—", trust)))
     rt = Table(title=f"runs ({len(snap['runs'])})", title_justify="left", box=None, pad_edge=False)
     for col, just in (("run", "left"), ("task", "left"), ("updater", "left"), ("update", "right"),
                       ("cost", "right"), ("via cm", "right"), ("rollouts/s", "right"), ("workers", "right"),
@@ -120,9 +124,9 @@ def render(snap: dict):
     for r in snap["runs"]:
         eta = ("done" if r["state"] == "done" else "waiting" if r["state"] == "waiting" else "—"
                if r["eta_s"] is None else f"{r['eta_s']:.0f} s" if r["eta_s"] < 600 else f"{r['eta_s'] / 60:.0f} min")
-        rt.add_row(r["run"], r["task"], r["algo"], f"{r['update']}/{r['updates']}", _num(r["cost"], ".4g"),
-                   _num(None if r["via_error"] is None else 100 * r["via_error"], ".2f"),
-                   _num(r["rollouts_per_s"], ".0f"), str(len(r["workers"])), eta)
+        rt.add_row(*map(Text, (r["run"], r["task"], r["algo"], f"{r['update']}/{r['updates']}", _num(r["cost"], ".4g"),
+                               _num(None if r["via_error"] is None else 100 * r["via_error"], ".2f"),
+                               _num(r["rollouts_per_s"], ".0f"), str(len(r["workers"])), eta)))
     foot = Text(time.strftime("%H:%M:%S", time.localtime(snap["time"]))
                 + (f"  ({snap['refused']} status replies refused)" if snap["refused"] else ""), style="dim")
     return Group(wt, Text(""), rt, foot)

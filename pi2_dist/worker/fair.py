@@ -7,8 +7,10 @@ work waiting). A run that queues many assignments at once — a large K, reassig
 learner catching up — therefore delays another run by at most one of its assignments, and no run
 waits while another has more than its turn. Within a run the order is first come, first served.
 
-The bound is on the total: :meth:`FairQueue.put_nowait` raises :class:`queue.Full` when ``maxsize``
-assignments are waiting, whatever their runs (the caller counts and drops it).
+The bound is on the total, and admission is fair too: when ``maxsize`` assignments are waiting, a
+new one of a run that has fewer waiting than the run with most pushes out that run's newest
+(:meth:`FairQueue.put_nowait` returns it, for the caller to count as dropped); otherwise the new one
+is refused (:class:`queue.Full`). A run that floods a worker therefore only ever drops its own.
 """
 
 from __future__ import annotations
@@ -34,16 +36,28 @@ class FairQueue:
         with self._cond:
             return self._n
 
-    def put_nowait(self, run: str, item) -> None:
+    def put_nowait(self, run: str, item):
+        """Queue ``item``; returns the item pushed out to make room (or ``None``), raises
+        :class:`queue.Full` if ``item`` itself is refused."""
+        evicted = None
         with self._cond:
             if self._n >= self.maxsize:
-                raise Full
+                longest = max(self._runs, key=lambda r: len(self._runs[r]))
+                mine = len(self._runs.get(run, ()))
+                if mine + 1 >= len(self._runs[longest]):
+                    raise Full
+                lq = self._runs[longest]
+                evicted = lq.pop()
+                self._n -= 1
+                if not lq:
+                    del self._runs[longest]
             q = self._runs.get(run)
             if q is None:  # a run that had nothing waiting joins the end of the rotation
                 q = self._runs[run] = deque()
             q.append(item)
             self._n += 1
             self._cond.notify()
+        return evicted
 
     def get(self, timeout: float | None = None):
         """The next run's oldest assignment; that run then goes to the end of the rotation."""

@@ -98,6 +98,7 @@ class Worker:
         self.session: zenoh.Session | None = None
         self.executed = 0
         self.meter = Meter()  # what pi2 status reads (worker/status.py)
+        self._status_cache: tuple[float, bytes] | None = None
 
     # --- callbacks (Zenoh threads): decode, validate, queue ------------------------------------
     def _oversized(self, payload, source: str) -> bool:
@@ -115,10 +116,12 @@ class Worker:
     def _enqueue(self, a: codec.Assign, source: str) -> None:
         """Queue an assignment for the main thread; never blocks (a full queue drops and counts it)."""
         try:
-            self.assignments.put_nowait(a.run, a)
+            out = self.assignments.put_nowait(a.run, a)
         except queue.Full:
-            self.rejects.add("queue_full", f"run {a.run} update {a.update} ticket {a.ticket}: {ASSIGN_QUEUE_MAX} "
-                             "assignments already waiting", source)
+            out = a
+        if out is not None:  # this one, or the newest of the run with most waiting (worker/fair.py)
+            self.rejects.add("queue_full", f"run {out.run} update {out.update} ticket {out.ticket}: "
+                             f"{ASSIGN_QUEUE_MAX} assignments already waiting", source)
 
     def _on_job(self, sample: zenoh.Sample) -> None:
         if self._oversized(sample.payload, "job"):
@@ -184,13 +187,17 @@ class Worker:
         rate, busy, runs = self.meter.window()
         c = self.cfg
         return status_msg.WorkerStatus(
-            v=1, worker=c.worker_id, kind=c.kind, host=socket.gethostname()[:253], threads=c.threads,
-            concurrency=c.concurrency, tasks=tuple(self.tasks), executed=self.executed, rollouts_per_s=rate,
-            busy=busy, queued=self.assignments.qsize(), runs=runs,
-            uptime_s=time.monotonic() - self.meter.started)
+            v=1, worker=c.worker_id, kind=c.kind, host=re.sub(r"[^A-Za-z0-9_.-]", "-", socket.gethostname())[:253],
+            threads=min(c.threads, 4096), concurrency=min(c.concurrency, keys.MAX_CONCURRENCY),
+            tasks=tuple(self.tasks), executed=self.executed, rollouts_per_s=rate, busy=busy,
+            queued=self.assignments.qsize(), runs=runs, uptime_s=time.monotonic() - self.meter.started)
 
     def _on_status_query(self, query: zenoh.Query) -> None:
-        query.reply(keys.worker_status(self.cfg.worker_id), status_msg.encode(self.status()))
+        now = time.monotonic()
+        cached = self._status_cache
+        if cached is None or now - cached[0] > 0.5:  # a flood of queries costs one snapshot per 0.5 s
+            cached = self._status_cache = (now, status_msg.fit(self.status()))
+        query.reply(keys.worker_status(self.cfg.worker_id), cached[1])
 
     # --- main thread --------------------------------------------------------------------------
     def _job_for(self, a: codec.Assign):
@@ -335,8 +342,11 @@ class Worker:
                         self.robot.idle()  # e.g. go home when the learner left
                     continue
                 t0, before = time.monotonic(), self.executed
-                self.handle(a)
-                self.meter.record(t0, time.monotonic(), self.executed - before, a.run)
+                self.meter.begin(t0)
+                try:
+                    self.handle(a)
+                finally:
+                    self.meter.record(t0, time.monotonic(), self.executed - before, a.run)
         finally:
             for d in [*self._pubs.values(), *reversed(decl)]:
                 try:
