@@ -20,7 +20,7 @@ HERE="$(cd "$(dirname "$0")" && pwd)"
 SRC="$(cd "$1" && pwd)"
 OUT="${2:-$SRC}"
 if [[ -d "$SRC/router" && -d "$SRC/learner" ]]; then
-    die "$SRC holds every role: give one role directory ($SRC/router, $SRC/learner or $SRC/workers/ID)"
+    die "$SRC holds every role: give one role directory ($SRC/router, $SRC/learner, $SRC/status or $SRC/workers/ID)"
 fi
 roles=()
 for r in router learner status worker; do [[ ! -f "$SRC/$r.pem" ]] || roles+=("$r"); done

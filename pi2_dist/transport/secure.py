@@ -14,8 +14,9 @@ Three layers, each enough to keep a stranger out and all three on by default:
   has its own identity, bound to its worker id: worker ``<id>`` (certificate CN and user
   ``pi2-worker-<id>``) may publish only ``pi2/v1/run/*/result/<id>``, hold only liveliness tokens
   under ``pi2/v1/worker/<id>/**``, subscribe only to jobs and ``pi2/v1/run/*/assign/<id>``, and the
-  router delivers it no other worker's assignments. Learners and workers answer status queries
-  (``pi2/v1/status/...``) about themselves only. The status reader (``pi2-status``, what ``pi2
+  router delivers it no other worker's assignments. Worker ``<id>`` may answer status queries about
+  itself only (``pi2/v1/status/worker/<id>``), the learner identity those about runs
+  (``pi2/v1/status/run/*``). The status reader (``pi2-status``, what ``pi2
   status`` uses) may only ask: status queries and the worker tokens, no put, no token, no queryable.
   Routers (CN ``pi2-router``) relay everything under ``pi2/v1/**``; nothing else is allowed to anyone.
 
