@@ -319,7 +319,7 @@ def test_learner_without_workers_says_so_waits_and_stops_cleanly_on_ctrl_c(fleet
 @pytest.mark.parametrize("args, needle", [
     (["learner", "--task", "nope", "--updates", "1", "--rollouts", "2", "--seed", "0", "--out", "X"], "unknown task"),
     (["learner", "--task", KIN, "--updates", "1", "--rollouts", "0", "--seed", "0", "--out", "X"], "--rollouts"),
-    (["learner", "--task", KIN, "--updates", "1", "--rollouts", "4", "--seed", "0"], "missing --out"),
+    (["learner", "--task", KIN, "--reuse", "10"], "--reuse must be in [0, rollouts) = [0, 10)"),  # default K
     (["learner", "--connect", "tcp/nohost", "--task", KIN, "--updates", "1", "--rollouts", "4", "--seed", "0",
       "--out", "X"], "bad endpoint"),
     (["learner", "--resume", "nowhere"], "no checkpoint"),

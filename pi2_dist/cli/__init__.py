@@ -8,8 +8,11 @@ from __future__ import annotations
 import importlib
 import importlib.util
 import sys
+from pathlib import PurePath
+from typing import get_args, get_origin
 
 import typer
+from typer.core import TyperCommand, TyperGroup
 
 #: command groups, each a module with ``register(app)``, registered in this order
 COMMAND_MODULES = (
@@ -20,7 +23,50 @@ COMMAND_MODULES = (
     "pi2_dist.cli.bench",  # bench, bench-plot
 )
 
-app = typer.Typer(
+def _value_hint(param, ctx=None) -> str | None:
+    """What the help shows after an option instead of typer's ``<int>``-style tag: nothing for a
+    flag or an argument (its name says it), the option's ``metavar`` when it sets one, else ``N``
+    (integer), ``X`` (number), ``PATH`` or ``TEXT``, with ``...`` when it may be repeated."""
+    if getattr(param, "param_type_name", "option") != "option" or getattr(param, "is_flag", False) \
+            or getattr(param, "count", False):
+        return None
+    if param.metavar is not None:
+        return param.metavar
+    ann = getattr(getattr(param, "type_descriptor", None), "annotation", None)
+    many = get_origin(ann) is list
+    if many:
+        ann = (get_args(ann) or (str,))[0]
+    hint = {int: "N", float: "X"}.get(ann) or ("PATH" if isinstance(ann, type) and issubclass(ann, PurePath) else "TEXT")
+    return hint + ("..." if many else "")
+
+
+class _PlainHelp:
+    """Help without the type column's tags: each parameter's ``display_type_rich`` (what typer
+    prints there, for rich and plain help alike) gives :func:`_value_hint` instead."""
+
+    def format_help(self, ctx, formatter):
+        for p in self.get_params(ctx):
+            p.display_type_rich = lambda ctx=None, p=p: _value_hint(p, ctx)
+        return super().format_help(ctx, formatter)
+
+
+class _PlainHelpCommand(_PlainHelp, TyperCommand):
+    pass
+
+
+class _PlainHelpGroup(_PlainHelp, TyperGroup):
+    pass
+
+
+class _App(typer.Typer):
+    """The ``pi2`` app: every command registered on it (by any module) prints help without tags."""
+
+    def command(self, name=None, *, cls=None, **kw):
+        return super().command(name, cls=cls or _PlainHelpCommand, **kw)
+
+
+app = _App(
+    cls=_PlainHelpGroup,
     name="pi2",
     help="PI² (Policy Improvement with Path Integrals) as a distributed rollout service over Zenoh.",
     no_args_is_help=True,

@@ -11,7 +11,7 @@ import typer
 from pi2_dist.core.noise import NOISE_MODES
 from pi2_dist.optim.optimizer import ANNEALING
 
-from .common import fail, task_or_fail
+from .common import check_task, default_out, fail, given, resolve_reuse, run_option
 
 
 def _csv(text: str, what: str) -> list[str]:
@@ -59,33 +59,37 @@ def _check_common(updates: int, rollouts: int, noise: str, annealing: str) -> No
 
 
 def compare(
+    ctx: typer.Context,
     task: str = typer.Option(..., "--task", help="registered task name (see `pi2 tasks`)"),
     algos: str = typer.Option("pi2,pi2-cma,pibb,cma-es,reinforce,enac", "--algos", help="comma-separated updaters"),
-    seeds: int = typer.Option(10, "--seeds", help="seeds 0 … N−1 per algorithm"),
-    first_seed: int = typer.Option(0, "--first-seed", help="first seed"),
-    updates: int = typer.Option(100, "--updates", "-U", help="updates per run"),
-    rollouts: int = typer.Option(10, "--rollouts", "-K", help="rollouts per update (all algorithms)"),
-    reuse: int = typer.Option(5, "--reuse", help="reused rollouts (PI², PI²-CMA, PI^BB; others use 0)"),
-    noise: str = typer.Option("rollout", "--noise", help=f"noise mode: {', '.join(NOISE_MODES)}"),
-    annealing: str = typer.Option("linear", "--annealing", help=f"σ schedule: {', '.join(ANNEALING)}"),
+    seeds: int = typer.Option(10, "--seeds", help="seeds FIRST … FIRST+N−1 per algorithm"),
+    first_seed: int = run_option("seed", "first seed", flags=("--first-seed",)),
+    updates: int = run_option("updates", "updates per run"),
+    rollouts: int = run_option("rollouts", "rollouts per update (all algorithms)"),
+    reuse: int = run_option("reuse", "reused rollouts (PI², PI²-CMA, PI^BB; others use 0; K−1 when K is smaller and --reuse is not given)"),
+    noise: str = run_option("noise"),
+    annealing: str = run_option("annealing"),
     set_: List[str] = typer.Option([], "--set", help="override a setting: ALGO.KEY=VALUE (e.g. enac.alpha=0.3)"),
     local_workers: int = typer.Option(0, "--local-workers", help="run through the service with W local workers (0: in-process)"),
     threads: int = typer.Option(1, "--threads", help="simulation threads (in-process)"),
-    out: Path = typer.Option(..., "--out", help="output directory (compare.json, per-seed runs, plots)"),
+    out: Optional[Path] = typer.Option(None, "--out", help="output directory: compare.json, per-seed runs, plots (default runs/TASK-seedS-N)"),
     plots: bool = typer.Option(True, "--plots/--no-plots", help="draw the figures into DIR"),
 ) -> None:
     """Run several updaters on one task (same DMP, rollouts and noise schedule); write compare.json."""
     from pi2_dist.optim.factory import algo_names
     from pi2_dist.experiments.compare import CompareConfig, run_compare
 
+    check_task(task)
     names = _csv(algos, "--algos")
     unknown = [a for a in names if a not in algo_names()]
     if unknown:
         fail(f"unknown algorithm {unknown[0]!r}; known: {', '.join(algo_names())}")
+    reuse = resolve_reuse(reuse, rollouts, given(ctx, "reuse"))
     _check_common(updates, rollouts, noise, annealing)
     if seeds < 1 or first_seed < 0 or not 0 <= reuse < rollouts or local_workers < 0:
         fail("need seeds >= 1, first seed >= 0, 0 <= reuse < rollouts, local workers >= 0")
-    task_or_fail(task)
+    if out is None:
+        out = compare_out(task, first_seed, seeds)
     cfg = CompareConfig(task=task, algos=tuple(names), seeds=tuple(range(first_seed, first_seed + seeds)),
                         updates=updates, out=out, rollouts=rollouts, reuse=reuse, noise=noise, annealing=annealing,
                         params=_params(set_, names), local_workers=local_workers, threads=threads)
@@ -96,6 +100,13 @@ def compare(
     typer.echo(summary_table(doc))
     if plots:
         _plot([out], out, None)
+    typer.echo(f"compare directory {out}")
+
+
+def compare_out(task: str, first_seed: int, seeds: int) -> Path:
+    """The directory of a comparison without ``--out``: ``runs/<task>-seed<S>-<N>`` (N seeds from S)."""
+    d = default_out(task, first_seed)
+    return d.with_name(f"{d.name}-{seeds}")
 
 
 def summary_table(doc: dict) -> str:
@@ -132,6 +143,7 @@ def sweep(
     from pi2_dist.optim.gradient import STEP_RULES
     from pi2_dist.experiments.sweep import SweepConfig, run_sweep
 
+    check_task(task)
     if algo not in ("reinforce", "enac"):
         fail(f"sweep is for the gradient methods (reinforce, enac), not {algo!r}")
     steps = _csv(step, "--step")
@@ -140,7 +152,6 @@ def sweep(
     _check_common(updates, rollouts, noise, annealing)
     if seeds < 1 or first_seed < 0:
         fail("need seeds >= 1 and first seed >= 0")
-    task_or_fail(task)
     cfg = SweepConfig(task=task, algo=algo, alphas=_floats(alphas, "--alphas"), steps=tuple(steps),
                       seeds=tuple(range(first_seed, first_seed + seeds)), updates=updates, out=out,
                       rollouts=rollouts, noise=noise, annealing=annealing)

@@ -12,7 +12,7 @@ from pi2_dist.core import registry
 from pi2_dist.core.noise import NOISE_MODES
 from pi2_dist.optim.optimizer import ANNEALING
 
-from .common import fail, task_or_fail
+from .common import check_task, default_out, fail, given, resolve_reuse, run_option, task_or_fail
 
 
 def tasks() -> None:
@@ -22,16 +22,17 @@ def tasks() -> None:
 
 
 def run(
+    ctx: typer.Context,
     task: str = typer.Option(..., "--task", help="registered task name (see `pi2 tasks`)"),
-    updates: int = typer.Option(100, "--updates", "-U", help="number of PI² updates"),
-    rollouts: int = typer.Option(10, "--rollouts", "-K", help="rollouts per update (new + reused)"),
-    reuse: int = typer.Option(5, "--reuse", help="best rollouts reused from the previous update"),
-    seed: int = typer.Option(0, "--seed", help="run seed (noise is a function of seed, update, rollout)"),
-    noise: str = typer.Option("rollout", "--noise", help=f"noise mode: {', '.join(NOISE_MODES)}"),
-    annealing: str = typer.Option("linear", "--annealing", help=f"σ schedule: {', '.join(ANNEALING)}"),
+    updates: int = run_option("updates"),
+    rollouts: int = run_option("rollouts"),
+    reuse: int = run_option("reuse"),
+    seed: int = run_option("seed"),
+    noise: str = run_option("noise"),
+    annealing: str = run_option("annealing"),
     threads: int = typer.Option(1, "--threads", help="simulation threads (mujoco.rollout)"),
-    algo: str = typer.Option("pi2", "--algo", help="updater (see `pi2 learner --help`)"),
-    out: Optional[Path] = typer.Option(None, "--out", help="write curve.csv, theta.npy and config.toml here"),
+    algo: str = run_option("algo"),
+    out: Optional[Path] = typer.Option(None, "--out", help="write curve.csv, theta.npy and config.toml here (default runs/TASK-seedS)"),
     every: int = typer.Option(10, "--every", help="print the curve every N updates"),
 ) -> None:
     """Learn a task in this process (no Zenoh) and print the learning curve."""
@@ -39,6 +40,8 @@ def run(
     from pi2_dist.learner.inprocess import run_inprocess
     from pi2_dist.optim.rundir import write_curve
 
+    check_task(task)
+    reuse = resolve_reuse(reuse, rollouts, given(ctx, "reuse"))
     if updates < 0 or rollouts < 1 or not 0 <= reuse < rollouts:
         fail(f"need updates >= 0, rollouts >= 1 and 0 <= reuse < rollouts (got U={updates}, K={rollouts}, reuse={reuse})")
     if noise not in NOISE_MODES:
@@ -49,6 +52,9 @@ def run(
         fail(f"unknown algorithm {algo!r}; known: {', '.join(algo_names())}")
     if threads < 1:
         fail(f"--threads must be >= 1, got {threads}")
+    out = out if out is not None else default_out(task, seed)
+    if out.exists() and not out.is_dir():
+        fail(f"--out {out} exists and is not a directory")
     t = task_or_fail(task)
     opt = make_optimizer(algo, t, n_updates=updates, n_rollouts=rollouts, n_reuse=reuse, seed=seed,
                          noise_mode=noise, annealing=annealing)
@@ -68,19 +74,17 @@ def run(
         run_inprocess(t, opt, threads=threads, on_row=show)
     except PoisonedUpdate as e:
         fail(str(e))
-    typer.echo(f"done in {time.perf_counter() - t0:.2f} s")
-    if out is not None:
-        import numpy as np
-        import tomli_w
+    import numpy as np
+    import tomli_w
 
-        out.mkdir(parents=True, exist_ok=True)
-        write_curve(out / "curve.csv", opt.curve)
-        np.save(out / "theta.npy", opt.theta)
-        # the same [run] table as `pi2 learner` writes, so `pi2 plot` / `pi2 render` know the task
-        run_table = dict(task=task, updates=updates, rollouts=rollouts, seed=seed, out=str(out), algo=algo,
-                         reuse=reuse, noise=noise, annealing=annealing)
-        (out / "config.toml").write_text(tomli_w.dumps({"run": run_table, "inprocess": {"threads": threads}}))
-
+    out.mkdir(parents=True, exist_ok=True)
+    write_curve(out / "curve.csv", opt.curve)
+    np.save(out / "theta.npy", opt.theta)
+    # the same [run] table as `pi2 learner` writes, so `pi2 plot` / `pi2 render` know the task
+    run_table = dict(task=task, updates=updates, rollouts=rollouts, seed=seed, out=str(out), algo=algo,
+                     reuse=reuse, noise=noise, annealing=annealing)
+    (out / "config.toml").write_text(tomli_w.dumps({"run": run_table, "inprocess": {"threads": threads}}))
+    typer.echo(f"done in {time.perf_counter() - t0:.2f} s; run directory {out}")
 
 def register(app: typer.Typer) -> None:
     app.command("tasks")(tasks)

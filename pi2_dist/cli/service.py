@@ -21,7 +21,7 @@ from pi2_dist.optim.factory import algo_names
 from pi2_dist.optim.optimizer import ANNEALING
 from pi2_dist.protocol.keys import DEFAULT_ENDPOINT
 
-from .common import fail
+from .common import RUN_DEFAULTS, check_task, default_out, fail, given, resolve_reuse, run_option
 
 
 def _setup_logging(verbose: bool = False, quiet: bool = False) -> None:
@@ -155,20 +155,31 @@ def worker_cmd(
 
 
 # --- learner / local ------------------------------------------------------------------------------
-def _run_config(config: Optional[Path], flags: dict, *, need_out: bool = True):
-    """Defaults ← TOML ``[run]`` ← flags; validated. Returns ``(LearnerConfig, zenoh_config)``."""
+OUT_HELP = "runs/TASK-seedS"
+
+def _given(ctx: typer.Context, values: dict) -> dict:
+    """The options of ``values`` the user gave (command line or environment), not their defaults."""
+    return {k: v for k, v in values.items() if given(ctx, k)}
+
+
+def _run_config(config: Optional[Path], flags: dict):
+    """:data:`~.common.RUN_DEFAULTS` ← TOML ``[run]`` ← the given ``flags``; validated, the task
+    first. Without ``out`` anywhere the run goes to ``runs/<task>-seed<S>``."""
     from pi2_dist.learner.distributed import LearnerConfig
 
     settings, zconf = _split_config(config)
     run = dict(settings.get("run", settings))
-    for k, v in flags.items():
-        if v is not None and v != []:
-            run[k] = v
-    for k in ("task", "updates", "rollouts", "seed", "out"):
-        if k not in run:
-            fail(f"missing --{k} (give it as a flag or in the [run] table of a --config TOML)")
-    if "reuse" not in run and isinstance(run["rollouts"], int):
-        run["reuse"] = max(0, min(5, run["rollouts"] - 1))  # the authors' 5, or fewer for a small K
+    run.update(flags)
+    if "task" not in run:
+        fail("missing --task (give it as a flag or in the [run] table of a --config TOML)")
+    check_task(run["task"])
+    for k in ("updates", "rollouts", "seed", "algo", "noise", "annealing"):
+        run.setdefault(k, getattr(RUN_DEFAULTS, k))
+    if "reuse" not in run:
+        run["reuse"] = resolve_reuse(RUN_DEFAULTS.reuse, run["rollouts"], False)
+    default_dir = "out" not in run
+    if default_dir:
+        run["out"] = str(default_out(run["task"], run["seed"]))
     if zconf is not None:
         run["zenoh_config"] = str(zconf)
     try:
@@ -182,8 +193,6 @@ def _run_config(config: Optional[Path], flags: dict, *, need_out: bool = True):
         fail(f"--deadline must be a number of seconds, got {cfg.deadline!r}")
     if not isinstance(cfg.connect, list) or not all(isinstance(e, str) for e in cfg.connect):
         fail(f"connect must be an endpoint or a list of endpoints, got {cfg.connect!r}")
-    if cfg.task not in registry.names():
-        fail(f"unknown task {cfg.task!r}; known tasks: {', '.join(registry.names())}")
     if not isinstance(cfg.updates, int) or cfg.updates < 0:
         fail(f"--updates must be >= 0, got {cfg.updates}")
     if not isinstance(cfg.rollouts, int) or cfg.rollouts < 1:
@@ -212,7 +221,8 @@ def _run_config(config: Optional[Path], flags: dict, *, need_out: bool = True):
         _split_config(cfg.zenoh_config)
     _check_out(cfg.out)
     if (cfg.out / "checkpoint.npz").exists():
-        fail(f"{cfg.out} already holds a run (checkpoint.npz); continue it with --resume {cfg.out} or pick another --out")
+        which = f"{cfg.out} (the run directory of {cfg.task} seed {cfg.seed} without --out)" if default_dir else str(cfg.out)
+        fail(f"{which} already holds a run (checkpoint.npz); continue it with --resume {cfg.out} or pick another --out")
     return cfg
 
 
@@ -316,18 +326,19 @@ def _via(curve) -> str:
 
 
 def learner_cmd(
+    ctx: typer.Context,
     connect: list[str] = typer.Option([], "--connect", help=f"router endpoint(s) (default {DEFAULT_ENDPOINT})"),
     task: Optional[str] = typer.Option(None, "--task", help="registered task (see `pi2 tasks`)"),
-    updates: Optional[int] = typer.Option(None, "--updates", "-U", help="number of updates"),
-    rollouts: Optional[int] = typer.Option(None, "--rollouts", "-K", help="rollouts per update (new + reused)"),
-    seed: Optional[int] = typer.Option(None, "--seed", help="run seed"),
-    out: Optional[Path] = typer.Option(None, "--out", help="run directory"),
-    algo: Optional[str] = typer.Option(None, "--algo", help=f"optimizer: {', '.join(algo_names())} (default pi2)"),
+    updates: int = run_option("updates"),
+    rollouts: int = run_option("rollouts"),
+    seed: int = run_option("seed"),
+    out: Optional[Path] = typer.Option(None, "--out", help=f"run directory (default {OUT_HELP})"),
+    algo: str = run_option("algo"),
     config: Optional[Path] = typer.Option(None, "--config", help="TOML run settings or Zenoh JSON5 file"),
     resume: Optional[Path] = typer.Option(None, "--resume", help="continue the run in this directory"),
-    reuse: Optional[int] = typer.Option(None, "--reuse", help="best rollouts reused from the previous update (default min(5, K-1))"),
-    noise: Optional[str] = typer.Option(None, "--noise", help=f"noise mode: {', '.join(NOISE_MODES)}"),
-    annealing: Optional[str] = typer.Option(None, "--annealing", help=f"σ schedule: {', '.join(ANNEALING)}"),
+    reuse: int = run_option("reuse"),
+    noise: str = run_option("noise"),
+    annealing: str = run_option("annealing"),
     run_id: Optional[str] = typer.Option(None, "--run-id", help="run id on the network (default generated)"),
     deadline: Optional[float] = typer.Option(None, "--deadline", help="smallest per-assignment deadline, s (5)"),
     no_progress: bool = typer.Option(False, "--no-progress", help="log lines instead of a progress bar"),
@@ -344,9 +355,9 @@ def learner_cmd(
         fail(f"--deadline must be > 0 seconds, got {deadline}")
 
     if resume is not None:
-        cfg = _resume_config(resume, {"task": task, "updates": updates, "rollouts": rollouts, "seed": seed,
-                                      "algo": algo, "reuse": reuse, "noise": noise, "annealing": annealing,
-                                      "run_id": run_id}, out)
+        cfg = _resume_config(resume, _given(ctx, {"task": task, "updates": updates, "rollouts": rollouts, "seed": seed,
+                                                  "algo": algo, "reuse": reuse, "noise": noise, "annealing": annealing,
+                                                  "run_id": run_id}), out)
         _, zconf = _split_config(config)
         if connect:
             cfg.connect = _endpoints(list(connect), "--connect")
@@ -355,9 +366,10 @@ def learner_cmd(
         if deadline is not None:
             cfg.deadline = deadline
     else:
-        cfg = _run_config(config, {"connect": list(connect), "task": task, "updates": updates, "rollouts": rollouts,
-                                   "seed": seed, "out": str(out) if out else None, "algo": algo, "reuse": reuse,
-                                   "noise": noise, "annealing": annealing, "run_id": run_id, "deadline": deadline})
+        cfg = _run_config(config, _given(ctx, {"connect": list(connect), "task": task, "updates": updates,
+                                               "rollouts": rollouts, "seed": seed, "out": str(out) if out else None,
+                                               "algo": algo, "reuse": reuse, "noise": noise, "annealing": annealing,
+                                               "run_id": run_id, "deadline": deadline}))
     cfg.progress = not no_progress
     _trust_settings(cfg, verify, probation, max_share, verify_seed)
     _setup_logging()
@@ -375,18 +387,19 @@ def learner_cmd(
 
 
 def local_cmd(
+    ctx: typer.Context,
     task: Optional[str] = typer.Option(None, "--task", help="registered task (see `pi2 tasks`)"),
     workers: int = typer.Option(2, "--workers", "-W", help="worker processes"),
-    updates: Optional[int] = typer.Option(None, "--updates", "-U", help="number of updates"),
-    rollouts: Optional[int] = typer.Option(None, "--rollouts", "-K", help="rollouts per update (new + reused)"),
-    seed: Optional[int] = typer.Option(None, "--seed", help="run seed"),
-    out: Optional[Path] = typer.Option(None, "--out", help="run directory"),
+    updates: int = run_option("updates"),
+    rollouts: int = run_option("rollouts"),
+    seed: int = run_option("seed"),
+    out: Optional[Path] = typer.Option(None, "--out", help=f"run directory (default {OUT_HELP})"),
     threads: int = typer.Option(1, "--threads", help="simulation threads per worker"),
-    algo: Optional[str] = typer.Option(None, "--algo", help=f"optimizer: {', '.join(algo_names())} (default pi2)"),
+    algo: str = run_option("algo"),
     config: Optional[Path] = typer.Option(None, "--config", help="TOML run settings"),
-    reuse: Optional[int] = typer.Option(None, "--reuse", help="best rollouts reused from the previous update (default min(5, K-1))"),
-    noise: Optional[str] = typer.Option(None, "--noise", help=f"noise mode: {', '.join(NOISE_MODES)}"),
-    annealing: Optional[str] = typer.Option(None, "--annealing", help=f"σ schedule: {', '.join(ANNEALING)}"),
+    reuse: int = run_option("reuse"),
+    noise: str = run_option("noise"),
+    annealing: str = run_option("annealing"),
     deadline: Optional[float] = typer.Option(None, "--deadline", help="smallest per-assignment deadline, s (5)"),
     no_progress: bool = typer.Option(False, "--no-progress", help="log lines instead of a progress bar"),
     resume: Optional[Path] = typer.Option(None, "--resume", help="continue the run in this directory"),
@@ -409,14 +422,15 @@ def local_cmd(
     if restarts < 0:
         fail(f"--restarts must be >= 0, got {restarts}")
     if resume is not None:
-        cfg = _resume_config(resume, {"task": task, "updates": updates, "rollouts": rollouts, "seed": seed,
-                                      "algo": algo, "reuse": reuse, "noise": noise, "annealing": annealing}, out)
+        cfg = _resume_config(resume, _given(ctx, {"task": task, "updates": updates, "rollouts": rollouts, "seed": seed,
+                                                  "algo": algo, "reuse": reuse, "noise": noise, "annealing": annealing}),
+                             out)
         if deadline is not None:
             cfg.deadline = deadline
     else:
-        cfg = _run_config(config, {"task": task, "updates": updates, "rollouts": rollouts, "seed": seed,
-                                   "out": str(out) if out else None, "algo": algo, "reuse": reuse, "noise": noise,
-                                   "annealing": annealing, "deadline": deadline})
+        cfg = _run_config(config, _given(ctx, {"task": task, "updates": updates, "rollouts": rollouts, "seed": seed,
+                                               "out": str(out) if out else None, "algo": algo, "reuse": reuse,
+                                               "noise": noise, "annealing": annealing, "deadline": deadline}))
     cfg.progress = not no_progress
     _trust_settings(cfg, verify, probation, max_share, verify_seed)
     _setup_logging()
