@@ -42,7 +42,7 @@ import numpy as np
 
 from pi2_dist.core.dmp import DMP, Trajectory
 from pi2_dist.core.registry import register
-from pi2_dist.core.task import Layout, RenderSpec, Signals, Task
+from pi2_dist.core.task import Layout, Marker, RenderSpec, RenderView, Signals, Task
 
 from . import phantom_model as pm
 
@@ -247,6 +247,20 @@ class PhantomGains(Task):
         sim = self.simulators()[-1]
         traj = self._dmp.run(np.asarray(theta, float)[None])
         return RenderSpec(sim.model, sim.initial_state(qpos=self.initial_qpos()), self.controls(traj)[0], "side")
+
+    def render_view(self) -> RenderView:
+        """Via-point (red) and goal (green) of the tip, the tip's path, seen from in front and above."""
+        via, goal = (tuple(float(v) for v in forward_kinematics(q)) for q in (Q_VIA, Q_GOAL))
+        return RenderView(markers=(Marker(via, (0.014, 0.0, 0.0), (0.9, 0.1, 0.1, 0.7)),
+                                   Marker(goal, (0.012, 0.0, 0.0), (0.1, 0.65, 0.1, 0.7))),
+                          trace="tip", trace_rgba=(0.95, 0.55, 0.05, 1.0), trace_width=0.003, free_camera=True,
+                          lookat=(0.28, 0.0, -0.02), distance=0.8, azimuth=60.0, elevation=-50.0)
+
+    def render_caption(self, metrics: dict[str, float]) -> str:
+        v, r = metrics.get("via_error"), metrics.get("gain_ratio")
+        if v is None or r is None:
+            return ""
+        return f"via-point error {1000 * v:.1f} mm (3 frictions), gains near/away from it ×{r:.2f}"
 
     # --- cost -------------------------------------------------------------------------------
     def cost(self, signals: Signals) -> tuple[np.ndarray, np.ndarray]:

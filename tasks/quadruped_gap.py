@@ -33,7 +33,7 @@ import numpy as np
 
 from pi2_dist.core.dmp import DMP, Trajectory
 from pi2_dist.core.registry import register
-from pi2_dist.core.task import Layout, RenderSpec, Signals, Task
+from pi2_dist.core.task import Layout, Marker, RenderSpec, RenderView, Signals, Task
 
 from . import quadruped_model as qm
 
@@ -207,6 +207,20 @@ class QuadrupedGap(Task):
         sim = self.simulator()
         traj = self._dmp.run(np.asarray(theta, float)[None])
         return RenderSpec(sim.model, sim.initial_state(qpos=self.initial_qpos()), self.controls(traj)[0], "side")
+
+    def render_view(self) -> RenderView:
+        """The gap's edges striped on the floor, the trunk's path, a camera following the trunk along x."""
+        edge = (0.006, 0.6, 0.002)
+        marks = tuple(Marker((x, 0.0, 0.0), edge, (1.0, 0.8, 0.0, 1.0), "box") for x in (-0.006, self.gap + 0.006))
+        return RenderView(markers=marks, trace="trunk", trace_rgba=(0.1, 0.3, 0.9, 1.0), trace_width=0.006,
+                          track="trunk", track_axes="x", lookat=(0.0, 0.0, 0.12), distance=1.5, azimuth=60.0,
+                          elevation=-24.0)
+
+    def render_caption(self, metrics: dict[str, float]) -> str:
+        d, c = metrics.get("jump_distance"), metrics.get("clears_gap")
+        if d is None or c is None:
+            return ""
+        return f"jump {100 * d:.0f} cm, {'clears' if c > 0.5 else 'does not clear'} the {100 * self.gap:.0f} cm gap"
 
     # --- cost -------------------------------------------------------------------------------
     def cost(self, signals: Signals) -> tuple[np.ndarray, np.ndarray]:

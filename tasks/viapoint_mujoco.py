@@ -26,7 +26,7 @@ import numpy as np
 
 from pi2_dist.core.dmp import Trajectory
 from pi2_dist.core.registry import register
-from pi2_dist.core.task import RenderSpec, RobotModel, Signals
+from pi2_dist.core.task import Marker, RenderSpec, RenderView, RobotModel, Signals
 
 from . import planar_arm
 from .viapoint import ViaPointArmBase
@@ -110,6 +110,17 @@ class MuJoCoViaPointArm(ViaPointArmBase):
         sim = self.simulator()
         traj = self._dmp.run(np.asarray(theta, float)[None])
         return RenderSpec(sim.model, self._state0.copy(), self.controls(traj)[0], "top")
+
+    def render_view(self) -> RenderView:
+        """The via-point (of :meth:`path_markers`, in the arm's plane) and the end effector's path."""
+        marks = tuple(Marker((float(x), float(y), 0.0), (0.03, 0.0, 0.0), (0.9, 0.1, 0.1, 0.85))
+                      for x, y in self.path_markers().values())
+        return RenderView(markers=marks, trace="end_effector", trace_rgba=(0.1, 0.55, 0.1, 1.0), trace_width=0.006,
+                          free_camera=True, lookat=(0.35, 0.32, 0.0), distance=1.5, azimuth=90.0, elevation=-90.0)
+
+    def render_caption(self, metrics: dict[str, float]) -> str:
+        v = metrics.get("via_error")
+        return "" if v is None else f"via-point error {100 * v:.2f} cm"
 
     def robot_model(self) -> RobotModel:
         """This arm, its servos tracking the joint targets, for ``--robot sim``."""

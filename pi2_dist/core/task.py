@@ -13,7 +13,8 @@ Optional hooks, with defaults that mean "the task has none", are what the rest o
 asks a task instead of naming it: :meth:`Task.robot_reference` (what a robot tracks),
 :meth:`Task.robot_model` (what ``--robot sim`` simulates), :meth:`Task.forward_kinematics` (the
 end effector, for robot drivers that measure joint angles only), :meth:`Task.render_spec`
-(``pi2 render``), :meth:`Task.path_markers` and :meth:`Task.plot_run` (``pi2 plot``).
+(``pi2 render``, dressed by :meth:`Task.render_view` and :meth:`Task.render_caption`),
+:meth:`Task.path_markers` and :meth:`Task.plot_run` (``pi2 plot``).
 """
 
 from __future__ import annotations
@@ -64,6 +65,39 @@ class RenderSpec(NamedTuple):
     state0: np.ndarray  # (nstate,) full physics state to start from (mjSTATE_FULLPHYSICS)
     ctrl: np.ndarray  # (S, nu) controls per simulation step
     camera: str  # name of a camera of the model
+
+
+class Marker(NamedTuple):
+    """A shape ``pi2 render`` draws into the scene (not part of the model, so no effect on the
+    simulation): a via-point, a target, the edge of a gap."""
+
+    pos: tuple[float, float, float]  # world position, m
+    size: tuple[float, float, float]  # sphere: (radius, 0, 0); box: half sizes; cylinder: (radius, half height, 0)
+    rgba: tuple[float, float, float, float] = (0.9, 0.1, 0.1, 0.9)
+    shape: str = "sphere"  # sphere, box or cylinder
+
+
+@dataclass(frozen=True)
+class RenderView:
+    """How ``pi2 render`` dresses the scene of :meth:`Task.render_spec`; every field is optional.
+
+    ``trace`` names a site (or a body) of the model whose path is drawn as a growing line.
+    With ``free_camera`` (or ``track``) the scene is seen by MuJoCo's free camera looking at
+    ``lookat`` from ``distance`` m at ``azimuth`` / ``elevation`` degrees, else by the render
+    spec's camera. ``track`` names a body (or site) that camera follows, along the axes in
+    ``track_axes`` (the other coordinates of the point looked at stay those of ``lookat``)."""
+
+    markers: tuple[Marker, ...] = ()
+    trace: str | None = None
+    trace_rgba: tuple[float, float, float, float] = (1.0, 0.55, 0.0, 1.0)
+    trace_width: float = 0.005  # m, radius of the trace's segments
+    free_camera: bool = False
+    track: str | None = None
+    track_axes: str = "xyz"
+    lookat: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    distance: float = 1.5
+    azimuth: float = 90.0
+    elevation: float = -20.0
 
 
 @dataclass(frozen=True)
@@ -169,6 +203,16 @@ class Task(abc.ABC):
         """The scene of the noiseless rollout of ``theta (D,B)`` for ``pi2 render``, or None (the
         default): the task has no MuJoCo scene."""
         return None
+
+    def render_view(self) -> RenderView:
+        """Markers, trace and camera ``pi2 render`` adds to :meth:`render_spec`'s scene; default
+        none (the scene as the model draws it, from the spec's camera)."""
+        return RenderView()
+
+    def render_caption(self, metrics: dict[str, float]) -> str:
+        """The task's part of a video caption from the :meth:`metrics` of the rendered rollout
+        (name → value), e.g. ``via-point error 0.04 cm``; default none."""
+        return ""
 
     def path_markers(self) -> dict[str, np.ndarray]:
         """Points to mark on the figure of end-effector paths, label → ``(2,)`` (e.g. a via-point);
