@@ -260,7 +260,7 @@ class PhantomGains(Task):
         v, r = metrics.get("via_error"), metrics.get("gain_ratio")
         if v is None or r is None:
             return ""
-        return f"via-point error {1000 * v:.1f} mm (3 frictions), gains near/away from it ×{r:.2f}"
+        return f"via-point error {1000 * v:.1f} mm (3 frictions), gains near/away from it x{r:.2f}"
 
     # --- cost -------------------------------------------------------------------------------
     def cost(self, signals: Signals) -> tuple[np.ndarray, np.ndarray]:

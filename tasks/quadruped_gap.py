@@ -213,8 +213,8 @@ class QuadrupedGap(Task):
         edge = (0.006, 0.6, 0.002)
         marks = tuple(Marker((x, 0.0, 0.0), edge, (1.0, 0.8, 0.0, 1.0), "box") for x in (-0.006, self.gap + 0.006))
         return RenderView(markers=marks, trace="trunk", trace_rgba=(0.1, 0.3, 0.9, 1.0), trace_width=0.006,
-                          track="trunk", track_axes="x", lookat=(0.0, 0.0, 0.12), distance=1.5, azimuth=60.0,
-                          elevation=-24.0)
+                          track="trunk", track_axes="x", lookat=(0.0, 0.0, 0.1), distance=1.6, azimuth=60.0,
+                          elevation=-38.0)
 
     def render_caption(self, metrics: dict[str, float]) -> str:
         d, c = metrics.get("jump_distance"), metrics.get("clears_gap")

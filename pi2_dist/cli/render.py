@@ -377,7 +377,7 @@ def _label(run_dir: Path, update: int | None) -> str:
     if update is not None:
         return f"update {update}"
     total = run_updates(run_dir)
-    return f"update {total} (learned)" if total is not None else "learned θ"
+    return f"update {total} (learned)" if total is not None else "learned"
 
 
 def render(

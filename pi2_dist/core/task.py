@@ -211,7 +211,8 @@ class Task(abc.ABC):
 
     def render_caption(self, metrics: dict[str, float]) -> str:
         """The task's part of a video caption from the :meth:`metrics` of the rendered rollout
-        (name → value), e.g. ``via-point error 0.04 cm``; default none."""
+        (name → value), e.g. ``via-point error 0.04 cm`` (Latin-1 text: the caption's font has no
+        Greek letters); default none."""
         return ""
 
     def path_markers(self) -> dict[str, np.ndarray]:
