@@ -80,6 +80,10 @@ def resolve_reuse(reuse: int, rollouts: Any, given: bool) -> Any:
     return max(0, min(reuse, rollouts - 1))
 
 
+#: how help texts name :func:`default_out`
+OUT_HELP = "runs/TASK-seedS"
+
+
 def default_out(task: str, seed: int) -> Path:
     """The run directory of a run without ``--out``: ``runs/<task>-seed<S>`` under the current directory."""
     return Path("runs") / f"{task}-seed{seed}"

@@ -11,7 +11,7 @@ import typer
 from pi2_dist.core.noise import NOISE_MODES
 from pi2_dist.optim.optimizer import ANNEALING
 
-from .common import check_task, default_out, fail, given, resolve_reuse, run_option
+from .common import OUT_HELP, check_task, default_out, fail, given, resolve_reuse, run_option
 
 
 def _csv(text: str, what: str) -> list[str]:
@@ -72,7 +72,7 @@ def compare(
     set_: List[str] = typer.Option([], "--set", help="override a setting: ALGO.KEY=VALUE (e.g. enac.alpha=0.3)"),
     local_workers: int = typer.Option(0, "--local-workers", help="run through the service with W local workers (0: in-process)"),
     threads: int = typer.Option(1, "--threads", help="simulation threads (in-process)"),
-    out: Optional[Path] = typer.Option(None, "--out", help="output directory: compare.json, per-seed runs, plots (default runs/TASK-seedS-N)"),
+    out: Optional[Path] = typer.Option(None, "--out", help=f"output directory: compare.json, per-seed runs, plots (default {OUT_HELP}-N)"),
     plots: bool = typer.Option(True, "--plots/--no-plots", help="draw the figures into DIR"),
 ) -> None:
     """Run several updaters on one task (same DMP, rollouts and noise schedule); write compare.json."""

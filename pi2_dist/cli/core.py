@@ -12,7 +12,7 @@ from pi2_dist.core import registry
 from pi2_dist.core.noise import NOISE_MODES
 from pi2_dist.optim.optimizer import ANNEALING
 
-from .common import check_task, default_out, fail, given, resolve_reuse, run_option, task_or_fail
+from .common import OUT_HELP, check_task, default_out, fail, given, resolve_reuse, run_option, task_or_fail
 
 
 def tasks() -> None:
@@ -32,7 +32,7 @@ def run(
     annealing: str = run_option("annealing"),
     threads: int = typer.Option(1, "--threads", help="simulation threads (mujoco.rollout)"),
     algo: str = run_option("algo"),
-    out: Optional[Path] = typer.Option(None, "--out", help="write curve.csv, theta.npy and config.toml here (default runs/TASK-seedS)"),
+    out: Optional[Path] = typer.Option(None, "--out", help=f"write curve.csv, theta.npy and config.toml here (default {OUT_HELP})"),
     every: int = typer.Option(10, "--every", help="print the curve every N updates"),
 ) -> None:
     """Learn a task in this process (no Zenoh) and print the learning curve."""

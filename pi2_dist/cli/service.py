@@ -21,7 +21,7 @@ from pi2_dist.optim.factory import algo_names
 from pi2_dist.optim.optimizer import ANNEALING
 from pi2_dist.protocol.keys import DEFAULT_ENDPOINT
 
-from .common import RUN_DEFAULTS, check_task, default_out, fail, given, resolve_reuse, run_option
+from .common import OUT_HELP, RUN_DEFAULTS, check_task, default_out, fail, given, resolve_reuse, run_option
 
 
 def _setup_logging(verbose: bool = False, quiet: bool = False) -> None:
@@ -155,8 +155,6 @@ def worker_cmd(
 
 
 # --- learner / local ------------------------------------------------------------------------------
-OUT_HELP = "runs/TASK-seedS"
-
 def _given(ctx: typer.Context, values: dict) -> dict:
     """The options of ``values`` the user gave (command line or environment), not their defaults."""
     return {k: v for k, v in values.items() if given(ctx, k)}
