@@ -249,7 +249,7 @@ class PhantomGains(Task):
         return RenderSpec(sim.model, sim.initial_state(qpos=self.initial_qpos()), self.controls(traj)[0], "side")
 
     def render_view(self) -> RenderView:
-        """Via-point (red) and goal (green) of the tip, the tip's path, seen from in front and above."""
+        """Via-point (red) and goal (green) of the tip, the tip's path, seen from behind the base and above."""
         via, goal = (tuple(float(v) for v in forward_kinematics(q)) for q in (Q_VIA, Q_GOAL))
         return RenderView(markers=(Marker(via, (0.014, 0.0, 0.0), (0.9, 0.1, 0.1, 0.7)),
                                    Marker(goal, (0.012, 0.0, 0.0), (0.1, 0.65, 0.1, 0.7))),

@@ -112,7 +112,8 @@ class MuJoCoViaPointArm(ViaPointArmBase):
         return RenderSpec(sim.model, self._state0.copy(), self.controls(traj)[0], "top")
 
     def render_view(self) -> RenderView:
-        """The via-point (of :meth:`path_markers`, in the arm's plane) and the end effector's path."""
+        """The via-point (of :meth:`path_markers`, in the arm's plane) and the end effector's path, seen from
+        straight above."""
         marks = tuple(Marker((float(x), float(y), 0.0), (0.03, 0.0, 0.0), (0.9, 0.1, 0.1, 0.85))
                       for x, y in self.path_markers().values())
         return RenderView(markers=marks, trace="end_effector", trace_rgba=(0.1, 0.55, 0.1, 1.0), trace_width=0.006,
