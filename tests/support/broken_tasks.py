@@ -77,9 +77,6 @@ class MetricArm(_Broken):
 
 
 BROKEN = {cls.name: cls for cls in (RandomArm, BatchArm, ThreadsArm, NaNArm, MetricArm)}
-#: the one check each of them must fail
-FAILS = {"broken-random": "determinism", "broken-batch": "batch", "broken-threads": "threads",
-         "broken-nan": "noisy", "broken-metric": "shapes"}
 
 for _name, _cls in BROKEN.items():
     try:
