@@ -27,7 +27,7 @@ KNOWN = {"phantom-gains": "its gain_ratio metric differs in the last bit between
 @pytest.fixture(scope="module")
 def registered_reports():
     """``pi2 check-task`` of every registered task, in one process (``--json``)."""
-    p = pi2(["check-task", *NAMES, "--json"], env_with(), timeout=600)
+    p = pi2(["check-task", *NAMES, "--rollouts", "4", "--json"], env_with(), timeout=600)
     assert p.returncode in (0, 1), p.stderr
     reports = json.loads(p.stdout)
     assert [r["task"] for r in reports] == NAMES

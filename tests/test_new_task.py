@@ -77,18 +77,7 @@ def test_the_skeleton_installs_registers_passes_check_task_and_learns(tmp_path):
     assert t.returncode == 0 and "3 passed" in t.stdout, t.stdout + t.stderr
 
 
-@pytest.mark.parametrize("args, says", [
-    (["new-task", "My_Task"], "invalid task name 'My_Task'"),
-    (["new-task", "2arm"], "invalid task name '2arm'"),
-    (["new-task", "my--arm"], "invalid task name 'my--arm'"),
-    (["new-task", "viapoint-2"], "task 'viapoint-2' is already registered"),
-    (["new-task", "my-arm", "--out", "full"], "full already exists and is not an empty directory"),
-    (["new-task", "my-arm", "--mjcf", "missing.xml"], "missing.xml: no such file"),
-    (["new-task", "my-arm", "--mjcf", "bad.xml"], "bad.xml: not a loadable MJCF model"),
-    (["new-task", "my-arm", "--mjcf", "idle.xml"], "idle.xml: the model has no actuators"),
-    (["new-task", "my-arm", "--mjcf", "mesh.xml"], "does not load once copied on its own"),
-])
-def test_refusals_are_one_line_and_write_nothing(tmp_path, args, says):
+def _fixtures(tmp_path: Path) -> list[Path]:
     (tmp_path / "full").mkdir()
     (tmp_path / "full" / "keep.txt").write_text("mine")
     (tmp_path / "bad.xml").write_text("<mujoco><worldbody><body><geom type='sphere'/></body>")
@@ -98,9 +87,40 @@ def test_refusals_are_one_line_and_write_nothing(tmp_path, args, says):
         "<mujoco><worldbody><body><joint name='j'/><geom size='.1'/></body></worldbody></mujoco>")
     (tmp_path / "mesh.xml").write_text(
         "<mujoco><include file='parts/arm.xml'/><actuator><motor joint='j'/></actuator></mujoco>")
-    before = sorted(p.relative_to(tmp_path) for p in tmp_path.rglob("*"))
+    return sorted(p.relative_to(tmp_path) for p in tmp_path.rglob("*"))
+
+
+@pytest.mark.parametrize("name, kw, says", [
+    ("My_Task", {}, "invalid task name 'My_Task'"),
+    ("2arm", {}, "invalid task name '2arm'"),
+    ("my--arm", {}, "invalid task name 'my--arm'"),
+    ("viapoint-2", {}, "task 'viapoint-2' is already registered"),
+    ("my-arm", {"out": "full"}, "full already exists and is not an empty directory"),
+    ("my-arm", {"out": "no/such/dir"}, "no such directory"),
+    ("my-arm", {"mjcf": "missing.xml"}, "missing.xml: no such file"),
+    ("my-arm", {"mjcf": "bad.xml"}, "bad.xml: not a loadable MJCF model"),
+    ("my-arm", {"mjcf": "idle.xml"}, "idle.xml: the model has no actuators"),
+    ("my-arm", {"mjcf": "mesh.xml"}, "does not load once copied on its own"),
+])
+def test_refusals_write_nothing(tmp_path, monkeypatch, name, kw, says):
+    from pi2_dist.experiments.new_task import ScaffoldError, new_task
+
+    before = _fixtures(tmp_path)
+    monkeypatch.chdir(tmp_path)
+    with pytest.raises(ScaffoldError) as e:
+        new_task(name, **{k: Path(v) for k, v in kw.items()})
+    assert says in str(e.value) and "\n" not in str(e.value)
+    assert sorted(p.relative_to(tmp_path) for p in tmp_path.rglob("*")) == before  # nothing written, no temp left
+    assert (tmp_path / "full" / "keep.txt").read_text() == "mine"
+
+
+@pytest.mark.parametrize("args, says", [
+    (["new-task", "My_Task"], "invalid task name 'My_Task'"),
+    (["new-task", "my-arm", "--mjcf", "idle.xml"], "idle.xml: the model has no actuators"),
+])
+def test_the_command_refuses_in_one_line(tmp_path, args, says):
+    before = _fixtures(tmp_path)
     p = pi2(args, env_with(), cwd=tmp_path)
     lines = p.stderr.strip().splitlines()
     assert p.returncode == 2 and len(lines) == 1 and lines[0].startswith("pi2: error: ") and says in lines[0], p.stderr
-    assert sorted(p.relative_to(tmp_path) for p in tmp_path.rglob("*")) == before  # nothing written, no temp left
-    assert (tmp_path / "full" / "keep.txt").read_text() == "mine"
+    assert sorted(p.relative_to(tmp_path) for p in tmp_path.rglob("*")) == before
