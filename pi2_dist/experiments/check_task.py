@@ -40,7 +40,7 @@ ORDER = ("build", "layout", "shapes", "statuses", "theta0", "noisy", "determinis
 NEEDS = {"layout": ("build",), "shapes": ("layout",), "statuses": ("shapes",), "theta0": ("shapes",),
          "noisy": ("shapes",), "determinism": ("shapes",), "batch": ("determinism",), "threads": ("determinism",),
          "time": ("shapes",), "estimate": ("shapes",)}
-#: what `pi2 local` simulates per update by default (messaging per update: docs/performance.md)
+#: seconds of messaging per update that ``pi2 local`` adds (docs/performance.md: ≈ 2.5–3.7 ms)
 MESSAGING_S = 0.003
 
 
@@ -320,7 +320,8 @@ class Checker:
         learner = max(0.0, per_update - sim)
         local = times[0] + (s.run_updates - 1) * (sim / s.workers + learner + MESSAGING_S)
         return (f"{s.run_updates} updates of K={s.run_rollouts}: ~{_duration(inprocess)} with pi2 run, "
-                f"~{_duration(local)} with pi2 local --workers {s.workers} ({1e3 * per_update:.3g} ms per update here)")
+                f"~{_duration(local)} with pi2 local --workers {s.workers} after its few seconds of start-up "
+                f"({1e3 * per_update:.3g} ms per update here)")
 
 
 def _duration(seconds: float) -> str:
