@@ -2,12 +2,12 @@
 
 It writes, into ``DIR`` (default ``./NAME``)::
 
-    pyproject.toml            the distribution NAME-task, its pi2_dist.tasks entry point NAME
-    PKG/__init__.py           PKG = NAME with "_" for "-", plus "_task"
-    PKG/model.xml             the given MJCF, copied (or a small 2-link arm)
-    PKG/task.py               the Task subclass: DMP → the actuators' controls → MuJoCo (batched)
-    PKG/cost.py               the cost terms and metrics, from recorded signals only
-    tests/test_task.py        pytest: the entry point, the cost, and `pi2 check-task` in a test
+    DIR/pyproject.toml        the distribution NAME-task, its pi2_dist.tasks entry point NAME
+    DIR/PKG/__init__.py       PKG = NAME with "_" for "-", plus "_task"
+    DIR/PKG/model.xml         the given MJCF, copied (or a small 2-link arm)
+    DIR/PKG/task.py           the Task subclass: DMP → the actuators' controls → MuJoCo (batched)
+    DIR/PKG/cost.py           the cost terms and metrics, from recorded signals only
+    DIR/tests/test_task.py    pytest: the entry point, the cost, and `pi2 check-task` in a test
 
 The numbers a model gives (actuators, the joints they drive, their rest positions, the timestep,
 a camera) are read from the MJCF and written into ``task.py`` as constants to edit. The skeleton
@@ -377,7 +377,7 @@ def files(name: str, info: ModelInfo, model_note: str) -> dict[str, str]:
                   camera=repr(info.camera))
     return {"pyproject.toml": PYPROJECT.substitute(values), f"{pkg}/__init__.py": INIT.substitute(values),
             f"{pkg}/task.py": TASK.substitute(values), f"{pkg}/cost.py": COST.substitute(values),
-            "tests/test_task.py": TEST.substitute(values)}
+            str(Path("tests", "test_task.py")): TEST.substitute(values)}
 
 
 def new_task(name: str, *, mjcf: Path | None = None, out: Path | None = None) -> Path:
