@@ -14,7 +14,6 @@ import pytest
 
 from support.install import env_with, pi2, pip_install
 
-ROOT = Path(__file__).resolve().parents[1]
 
 #: a model of one's own: a slider driven by a motor (not a servo), a hinge driven by a servo, a camera
 SLIDER = """<mujoco model="slider">
