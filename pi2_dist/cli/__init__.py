@@ -22,6 +22,7 @@ COMMAND_MODULES = (
     "pi2_dist.cli.render",  # render
     "pi2_dist.cli.bench",  # bench, bench-plot
     "pi2_dist.cli.status",  # status
+    "pi2_dist.cli.tasks_cmd",  # new-task, check-task
 )
 
 def _value_hint(param, ctx=None) -> str | None:
