@@ -12,6 +12,7 @@ from pi2_dist.core.noise import NOISE_MODES
 from pi2_dist.optim.optimizer import ANNEALING
 
 from .common import fail, task_or_fail
+from .track import follow as track_follow, option as track_option
 
 
 def _csv(text: str, what: str) -> list[str]:
@@ -73,6 +74,7 @@ def compare(
     threads: int = typer.Option(1, "--threads", help="simulation threads (in-process)"),
     out: Path = typer.Option(..., "--out", help="output directory (compare.json, per-seed runs, plots)"),
     plots: bool = typer.Option(True, "--plots/--no-plots", help="draw the figures into DIR"),
+    track: List[str] = track_option(),
 ) -> None:
     """Run several updaters on one task (same DMP, rollouts and noise schedule); write compare.json."""
     from pi2_dist.optim.factory import algo_names
@@ -89,6 +91,7 @@ def compare(
     cfg = CompareConfig(task=task, algos=tuple(names), seeds=tuple(range(first_seed, first_seed + seeds)),
                         updates=updates, out=out, rollouts=rollouts, reuse=reuse, noise=noise, annealing=annealing,
                         params=_params(set_, names), local_workers=local_workers, threads=threads)
+    track_follow(track, out, compare=True, experiment=task, params=cfg)
     try:
         doc = run_compare(cfg, log=typer.echo)
     except (RuntimeError, ValueError) as e:

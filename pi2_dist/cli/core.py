@@ -13,6 +13,7 @@ from pi2_dist.core.noise import NOISE_MODES
 from pi2_dist.optim.optimizer import ANNEALING
 
 from .common import fail, task_or_fail
+from .track import follow as track_follow, option as track_option
 
 
 def tasks() -> None:
@@ -33,6 +34,7 @@ def run(
     algo: str = typer.Option("pi2", "--algo", help="updater (see `pi2 learner --help`)"),
     out: Optional[Path] = typer.Option(None, "--out", help="write curve.csv, theta.npy and config.toml here"),
     every: int = typer.Option(10, "--every", help="print the curve every N updates"),
+    track: list[str] = track_option(),
 ) -> None:
     """Learn a task in this process (no Zenoh) and print the learning curve."""
     from pi2_dist.optim.factory import algo_names, make_optimizer
@@ -50,6 +52,7 @@ def run(
     if threads < 1:
         fail(f"--threads must be >= 1, got {threads}")
     t = task_or_fail(task)
+    track_follow(track, out, experiment=task)
     opt = make_optimizer(algo, t, n_updates=updates, n_rollouts=rollouts, n_reuse=reuse, seed=seed,
                          noise_mode=noise, annealing=annealing)
     t0 = time.perf_counter()

@@ -22,6 +22,7 @@ from pi2_dist.optim.optimizer import ANNEALING
 from pi2_dist.protocol.keys import DEFAULT_ENDPOINT
 
 from .common import fail
+from .track import follow as track_follow, option as track_option
 
 
 def _setup_logging(verbose: bool = False, quiet: bool = False) -> None:
@@ -335,6 +336,7 @@ def learner_cmd(
     probation: Optional[int] = typer.Option(None, "--probation", help="rollouts of a new worker all checked before it is trusted (default 10)"),
     max_share: Optional[float] = typer.Option(None, "--max-share", help="most of an update's rollouts one worker holds while another could take them (default 0.5)"),
     verify_seed: Optional[int] = typer.Option(None, "--verify-seed", hidden=True, help="seed of the check sampling (tests; default secret)"),
+    track: list[str] = track_option(),
 ) -> None:
     """Learn a task with rollouts run by workers over Zenoh."""
     from pi2_dist.learner.distributed import prepare
@@ -366,6 +368,7 @@ def learner_cmd(
     except ValueError as e:
         fail(str(e))
     ui = progress.ProgressUI(cfg.updates, enabled=cfg.progress)
+    track_follow(track, cfg.out, experiment=cfg.task)
 
     def go():
         with ui:
@@ -396,6 +399,7 @@ def local_cmd(
     probation: Optional[int] = typer.Option(None, "--probation", help="rollouts of a new worker all checked before it is trusted (default 10)"),
     max_share: Optional[float] = typer.Option(None, "--max-share", help="most of an update's rollouts one worker holds while another could take them (default 0.5)"),
     verify_seed: Optional[int] = typer.Option(None, "--verify-seed", hidden=True, help="seed of the check sampling (tests; default secret)"),
+    track: list[str] = track_option(),
 ) -> None:
     """Router + W worker processes + learner on this machine (loopback)."""
     from pi2_dist.supervisor.local import run_local
@@ -420,6 +424,7 @@ def local_cmd(
     cfg.progress = not no_progress
     _trust_settings(cfg, verify, probation, max_share, verify_seed)
     _setup_logging()
+    track_follow(track, cfg.out, experiment=cfg.task)
     holder = {}
 
     def go():
