@@ -235,3 +235,14 @@ def test_missing_extra_says_how_to_install_it(tmp_path):
     assert p.returncode == 2
     assert p.stderr.strip() == "pi2: error: --track mlflow needs mlflow: pip install -e '.[track]'"
     assert not out.exists()
+
+
+def test_a_mujoco_run_gets_its_video(tmp_path):
+    """A task with a MuJoCo scene: the GIF of the final rollout (pi2 render's) is among the images."""
+    out = tmp_path / "run"
+    p = pi2("run", "--task", "viapoint-2", "-U", "1", "-K", "3", "--reuse", "1", "--out", str(out),
+            "--track", "tensorboard")
+    assert p.returncode == 0, p.stderr
+    _, _, images = tb_scalars(out / "tb")
+    gif = images["video/rollout"][0]
+    assert gif[:6] in (b"GIF89a", b"GIF87a") and gif.count(b"\x21\xf9\x04") > 10  # a graphic control block per frame

@@ -296,19 +296,30 @@ def _summary_rows(rows: list[dict[str, str]]) -> list[tuple[str, object]]:
     return out
 
 
-def _figures(d: Path, tmp: Path) -> list[tuple[Path, str]]:
-    files = plot_dirs([d], tmp)
+def _figures(d: Path, tmp: Path) -> list[tuple[Path, str]] | str:
+    """``pi2 plot``'s figures of ``d`` with their captions, or why there are none (text)."""
+    try:
+        files = plot_dirs([d], tmp)
+    except ImportError:  # matplotlib: pi2 report says so before it starts
+        raise
+    except Exception as e:  # noqa: BLE001 - a task that is not installed here still gets its page
+        return f"no figures: {type(e).__name__}: {e}"
     return [(Path(f), Path(f).relative_to(tmp).as_posix()) for f in files if Path(f).is_file()]
 
 
-def _run_body(d: Path, tmp: Path, *, with_figures: bool = True) -> str:
+def _figures_section(d: Path, tmp: Path) -> str:
+    figs = _figures(d, tmp)
+    if isinstance(figs, str):
+        return f"<h2>Figures</h2><p>{_e(figs)}</p>"
+    return "<h2>Figures</h2>" + ("".join(_figure(p, c) for p, c in figs) or "<p>none</p>")
+
+
+def _run_body(d: Path, tmp: Path) -> str:
     rows = _read_csv(d / "curve.csv")
     meta = _run_meta(d)
     k = meta.get("rollouts") or (meta.get("settings") or {}).get("n_rollouts")
     parts = ["<h2>Summary</h2>", _table(_summary_rows(rows))]
-    if with_figures:
-        figs = _figures(d, tmp)
-        parts.append("<h2>Figures</h2>" + ("".join(_figure(p, c) for p, c in figs) or "<p>none</p>"))
+    parts.append(_figures_section(d, tmp))
     parts.append("<h2>Configuration</h2>" + _table(_config_rows(d), ("setting", "value")))
     ro = _read_csv(d / "rollouts.csv")
     parts.append("<h2>Workers</h2>")
@@ -339,8 +350,7 @@ def _compare_body(d: Path, tmp: Path) -> str:
                  "(median over seeds), final cost and via-point error (mean ± std over seeds), wall time per run</p>")
     parts.append(_table(rows, ("algorithm", "first hit", "seeds reached", "stays below", "final cost",
                                "final via error [cm]", "wall per run [s]")))
-    figs = _figures(d, tmp)
-    parts.append("<h2>Figures</h2>" + ("".join(_figure(p, c) for p, c in figs) or "<p>none</p>"))
+    parts.append(_figures_section(d, tmp))
     cfg = doc.get("config", {})
     parts.append("<h2>Configuration</h2>" + _table([(k, v) for k, v in cfg.items() if k != "out"], ("setting", "value")))
     shared = [r for algo, a in doc["algos"].items() for seed in a["seeds"]
