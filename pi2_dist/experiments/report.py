@@ -56,6 +56,8 @@ def _fmt(v) -> str:
         if math.isnan(v):
             return "NaN"
         return f"{v:.6g}"
+    if isinstance(v, (list, tuple, dict)) and not v:
+        return "—"
     if isinstance(v, (list, tuple)):
         return ", ".join(_fmt(x) for x in v)
     if isinstance(v, dict):

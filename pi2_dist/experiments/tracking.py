@@ -414,6 +414,7 @@ class _Followed:
         self.logged: list[tuple[str, ...]] = []
         self.header: list[str] = []
         self.stat: tuple | None = None
+        self.meta_stat: tuple | None = None
         self.params: dict[str, str] = {}
         self.done = False
         if params:
@@ -426,10 +427,23 @@ class _Followed:
                 s.params(h, new)
             self.params.update(new)
 
+    def _meta_stat(self) -> tuple:
+        out = []
+        for name in ("config.toml", "run.json"):
+            try:
+                st = os.stat(self.dir / name)
+                out.append((st.st_ino, st.st_size, st.st_mtime_ns))
+            except OSError:
+                out.append(None)
+        return tuple(out)
+
     def poll(self) -> None:
-        p = run_params(self.dir)
-        if p:
-            self._params(p)
+        meta = self._meta_stat()
+        if meta != self.meta_stat:  # parameters: read again only when their files change
+            p = run_params(self.dir)
+            if p:
+                self._params(p)
+            self.meta_stat = meta
         path = self.dir / "curve.csv"
         try:
             st = os.stat(path)
