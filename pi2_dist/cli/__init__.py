@@ -23,6 +23,7 @@ COMMAND_MODULES = (
     "pi2_dist.cli.bench",  # bench, bench-plot
     "pi2_dist.cli.status",  # status
     "pi2_dist.cli.tasks_cmd",  # new-task, check-task
+    "pi2_dist.cli.report",  # report
 )
 
 def _value_hint(param, ctx=None) -> str | None:

@@ -12,6 +12,7 @@ from pi2_dist.core.noise import NOISE_MODES
 from pi2_dist.optim.optimizer import ANNEALING
 
 from .common import OUT_HELP, check_task, default_out, fail, given, resolve_reuse, run_option
+from .track import follow as track_follow, option as track_option
 
 
 def _csv(text: str, what: str) -> list[str]:
@@ -96,6 +97,7 @@ def compare(
     threads: int = typer.Option(1, "--threads", help="simulation threads (in-process)"),
     out: Optional[Path] = typer.Option(None, "--out", help=f"output directory: compare.json, per-seed runs, plots (default {OUT_HELP}-N)"),
     plots: bool = typer.Option(True, "--plots/--no-plots", help="draw the figures into DIR"),
+    track: List[str] = track_option(),
 ) -> None:
     """Run several updaters on one task (same DMP, rollouts and noise schedule); write compare.json."""
     from pi2_dist.optim.factory import algo_names
@@ -117,6 +119,7 @@ def compare(
                         updates=updates, out=out, rollouts=rollouts, reuse=reuse, noise=noise, annealing=annealing,
                         params=_params(set_, names), local_workers=local_workers, threads=threads,
                         connect=connect, concurrent=concurrent)
+    track_follow(track, out, compare=True, experiment=task, params=cfg)
     try:
         doc = run_compare(cfg, log=typer.echo)
     except (RuntimeError, ValueError) as e:

@@ -13,6 +13,7 @@ from pi2_dist.core.noise import NOISE_MODES
 from pi2_dist.optim.optimizer import ANNEALING
 
 from .common import OUT_HELP, check_task, default_out, fail, given, resolve_reuse, run_option, task_or_fail
+from .track import follow as track_follow, option as track_option
 
 
 def tasks() -> None:
@@ -34,6 +35,7 @@ def run(
     algo: str = run_option("algo"),
     out: Optional[Path] = typer.Option(None, "--out", help=f"write curve.csv, theta.npy and config.toml here (default {OUT_HELP})"),
     every: int = typer.Option(10, "--every", help="print the curve every N updates"),
+    track: list[str] = track_option(),
 ) -> None:
     """Learn a task in this process (no Zenoh) and print the learning curve."""
     from pi2_dist.optim.factory import algo_names, make_optimizer
@@ -56,6 +58,7 @@ def run(
     if out.exists() and not out.is_dir():
         fail(f"--out {out} exists and is not a directory")
     t = task_or_fail(task)
+    track_follow(track, out, experiment=task)
     opt = make_optimizer(algo, t, n_updates=updates, n_rollouts=rollouts, n_reuse=reuse, seed=seed,
                          noise_mode=noise, annealing=annealing)
     t0 = time.perf_counter()
