@@ -208,6 +208,22 @@ class PhantomGains(Task):
     def control_cost_matrix(self) -> np.ndarray:
         return CONTROL_WEIGHT * np.eye(N_BASIS)
 
+    def card(self) -> dict:
+        """Task card (docs/protocol.md, "phantom-gains"): the three friction conditions' MJCF, the gain
+        schedule's constants, the cost weights; DOFs 3-5 scale their forcing (GainScheduleDMP)."""
+        c = self._cost
+        return {"dmp": {"forcing_scale": self._dmp._scale},
+                "execution": {"kind": "mujoco-gain-schedule", "mjcf": [self.xml(k) for k in CONDITIONS],
+                              "substeps": SUBSTEPS, "initial_qpos": Q_START,
+                              "params": {"log_kp_min": LOG_KMIN, "log_kp_max": LOG_KMAX, "xi": XI,
+                                         "tip_sensor": "tip_pos"}},
+                "cost": {"kind": "phantom-gains", "params": {
+                    "w_gain": W_GAIN, "kp_max": 10.0**LOG_KMAX, "w_via": W_VIA, "via_point": VIA_POINT,
+                    "via_step": c.via_step, "goal_point": GOAL_POINT, "w_goal": W_GOAL, "w_goal_vel": W_GOAL_VEL,
+                    "window": c.window}},
+                "metrics": ["via_error", "via_error_max", "goal_error", "gain_ratio", "mean_gain"],
+                "curve": {m: m for m in ("via_error", "via_error_max", "goal_error", "gain_ratio", "mean_gain")}}
+
     # --- execution ----------------------------------------------------------------------------
     def controls(self, traj: Trajectory) -> np.ndarray:
         """Actuator controls per simulation step ``(K, N·SUBSTEPS, 9)``: for each joint

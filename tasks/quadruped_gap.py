@@ -176,6 +176,20 @@ class QuadrupedGap(Task):
     def control_cost_matrix(self) -> np.ndarray:
         return CONTROL_WEIGHT * np.eye(N_BASIS)
 
+    def card(self) -> dict:
+        """Task card (docs/protocol.md, "quadruped-gap"): the MJCF, the start pose and the cost weights.
+        The cost's formula is described in words only (tasks/quadruped_gap.py GapJumpCost), so the
+        docs' example workers decline this task."""
+        return {"execution": {"kind": "mujoco-quadruped", "mjcf": [self.xml()], "substeps": SUBSTEPS,
+                              "initial_qpos": self.initial_qpos(),
+                              "params": {"points": POINTS, "feet": FEET, "joints": list(qm.joint_names())}},
+                "cost": {"kind": "quadruped-gap", "params": {
+                    "gap": self.gap, "start_x": START_X, "torque_max": qm.TORQUE, "w_effort": W_EFFORT,
+                    "w_tilt": W_TILT, "w_pit": W_PIT, "w_dist": W_DIST, "w_land": W_LAND,
+                    "w_final_tilt": W_FINAL_TILT, "w_final_speed": W_FINAL_SPEED, "w_final_height": W_FINAL_HEIGHT}},
+                "metrics": ["jump_distance", "clears_gap", "hind_margin", "in_gap", "final_speed"],
+                "curve": {m: m for m in ("jump_distance", "clears_gap", "hind_margin", "in_gap", "final_speed")}}
+
     # --- execution ----------------------------------------------------------------------------
     def controls(self, traj: Trajectory) -> np.ndarray:
         """Servo targets per simulation step ``(K, N·SUBSTEPS, 12)`` (DMP output held 10 ms)."""

@@ -125,6 +125,21 @@ class ViaPointArmBase(Task):
     def metrics(self, signals: Signals) -> dict[str, np.ndarray]:
         return self._cost.metrics(signals)
 
+    def card(self) -> dict:
+        """Task card (docs/protocol.md): the via-point cost on ``qacc`` and ``ee``; the execution is
+        the subclass's (:meth:`card_execution`)."""
+        c = self._cost
+        return {"execution": self.card_execution(),
+                "cost": {"kind": "viapoint", "params": {
+                    "acc_weight": c.acc_weight, "dof_weights": c.dof_weights, "via_point": VIA_POINT,
+                    "via_step": c.via_step, "via_weight": VIA_WEIGHT}},
+                "metrics": ["via_error"], "curve": {"via_error": "via_error"}}
+
+    def card_execution(self) -> dict:
+        """How the DMP output is executed, for the task card: the kinematic arm (``qacc = ÿ``, ``ee``
+        the forward kinematics of ``y`` with links of ``link`` m)."""
+        return {"kind": "planar-arm-kinematic", "params": {"link": 1.0 / self.n_dof}}
+
     def forward_kinematics(self, qpos: np.ndarray) -> np.ndarray:
         """The end effector ``ee (..., 2)`` of the planar arm (equal links summing to 1 m)."""
         return forward_kinematics(qpos)

@@ -111,6 +111,11 @@ class MuJoCoViaPointArm(ViaPointArmBase):
         traj = self._dmp.run(np.asarray(theta, float)[None])
         return RenderSpec(sim.model, self._state0.copy(), self.controls(traj)[0], "top")
 
+    def card_execution(self) -> dict:
+        """Task card: this arm in MuJoCo, its servo targets interpolated between policy samples."""
+        return {"kind": "mujoco-position-servo", "mjcf": [self.xml], "substeps": self.substeps,
+                "initial_qpos": self._dmp.y0, "params": {"end_effector_sensor": "end_effector"}}
+
     def robot_model(self) -> RobotModel:
         """This arm, its servos tracking the joint targets, for ``--robot sim``."""
         return RobotModel(xml=self.xml, substeps=self.substeps, inertia=self._inertia.copy())

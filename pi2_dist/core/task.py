@@ -11,7 +11,8 @@ reported, not raised, and the learner leaves it out of the update); ``rejected``
 
 Optional hooks, with defaults that mean "the task has none", are what the rest of the package
 asks a task instead of naming it: :meth:`Task.robot_reference` (what a robot tracks),
-:meth:`Task.robot_model` (what ``--robot sim`` simulates), :meth:`Task.forward_kinematics` (the
+:meth:`Task.robot_model` (what ``--robot sim`` simulates), :meth:`Task.card` (the task card
+served to workers written without pi2_dist), :meth:`Task.forward_kinematics` (the
 end effector, for robot drivers that measure joint angles only), :meth:`Task.render_spec`
 (``pi2 render``), :meth:`Task.path_markers` and :meth:`Task.plot_run` (``pi2 plot``).
 """
@@ -153,6 +154,15 @@ class Task(abc.ABC):
         Default: the DMP output as joint targets from ``home = y0``. A task whose DMP output is
         not joint targets (e.g. targets and log gains) maps it here."""
         return {"home": self.dmp().y0, "q": traj.y[k], "qd": traj.yd[k], "qdd": traj.ydd[k]}
+
+    def card(self) -> dict:
+        """The task-specific part of the run's task card (``docs/protocol.md``, "The task card";
+        :func:`pi2_dist.protocol.card.build` adds the layout, the DMP and ``R``): ``{"execution":
+        {"kind", "mjcf", "substeps", "initial_qpos", "params"}, "cost": {"kind", "params"}, "metrics":
+        [...], "curve": {column: metric}}``, optionally ``"dmp": {"forcing_scale": (D,)}``. Default: the
+        execution and cost are not described (kind ``unspecified``): a worker written from the docs
+        cannot run the task and declines it."""
+        return {"execution": {"kind": "unspecified"}, "cost": {"kind": "unspecified"}, "metrics": [], "curve": {}}
 
     def robot_model(self) -> RobotModel | None:
         """The arm ``--robot sim`` simulates for this task, or None (the default): the simulated

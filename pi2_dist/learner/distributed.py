@@ -36,6 +36,7 @@ import zenoh
 
 from pi2_dist.core.noise import EVAL_INDEX
 from pi2_dist.core.task import Task
+from pi2_dist.learner import card as task_card
 from pi2_dist.learner import checkpoint
 from pi2_dist.optim.rundir import write_curve
 from pi2_dist.learner.verify import PROBATION, RATE, Check, Verifier, same_rows
@@ -982,6 +983,7 @@ class DistributedLearner:
             decl.append(s.declare_subscriber(keys.all_results(self.run_id), guarded("result", log)(self._on_result)))
             decl.append(s.declare_queryable(keys.job(self.run_id), guarded("job query", log)(self._on_job_query)))
             decl.append(s.declare_queryable(keys.params(self.run_id), guarded("params query", log)(self._on_params_query)))
+            decl.append(task_card.serve(s, self.run_id, self.task, log))  # what foreign workers need of the task
             decl.append(s.liveliness().declare_subscriber(keys.WORKERS, guarded("liveliness", log)(self._on_liveliness),
                                                           history=True))
             decl.append(s.liveliness().declare_token(keys.learner_token(self.run_id)))

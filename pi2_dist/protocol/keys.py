@@ -9,6 +9,7 @@ share one router without seeing each other's traffic::
     pi2/v1/run/<run>/assign/<worker>          assignments to one worker (put)
     pi2/v1/run/<run>/result/<worker>          results and declines from one worker (put)
     pi2/v1/run/<run>/params                   queryable: explicit θ+ε of rollouts (foreign workers)
+    pi2/v1/run/<run>/card                     queryable: the run's task card (:mod:`.card`)
 
 Worker capabilities ride in the liveliness key itself (tokens carry no payload). Keys and names come
 from peers: parsing refuses anything malformed with :class:`InvalidName` only, and :func:`printable` is
@@ -193,6 +194,11 @@ def all_results(run: str) -> str:
 
 def params(run: str) -> str:
     return f"{run_prefix(run)}/params"
+
+
+def card(run: str) -> str:
+    """Queryable of the run's task card (what a worker without pi2_dist needs to run the task)."""
+    return f"{run_prefix(run)}/card"
 
 
 def run_of(key: str) -> str | None:
