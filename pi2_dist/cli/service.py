@@ -97,7 +97,7 @@ def worker_cmd(
     tasks: Optional[str] = typer.Option(None, "--tasks", help="comma-separated tasks to serve (default: all)"),
     run: list[str] = typer.Option([], "--run", help="serve only these run ids (default: every run)"),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="log warnings only"),
-    delay: float = typer.Option(0.0, "--delay", hidden=True, help="extra seconds per assignment (tests, demos)"),
+    delay: float = typer.Option(0.0, "--delay", help="seconds to sleep per assignment (a slow worker, for demos and tests)"),
     robot: Optional[str] = typer.Option(None, "--robot", help="run rollouts on a robot: 'sim' or MODULE:CLASS (a RobotDriver; docs/robots.md)"),
     confirm: Optional[str] = typer.Option(None, "--confirm", help="with --robot: operator approves each rollout: tty (prompt) or key (Zenoh messages)"),
 ) -> None:
