@@ -17,6 +17,7 @@ import argparse
 import collections
 import hashlib
 import queue
+import re
 import signal
 import sys
 import threading
@@ -67,6 +68,39 @@ def unpack(b: bytes, *types: str) -> dict | None:
     if not isinstance(m, dict) or m.get("v") != 1 or m.get("type") not in types:
         return None
     return m
+
+
+NAME = re.compile(r"^[A-Za-z0-9_.\-]{1,64}$")
+
+
+def name(v) -> bool:
+    return isinstance(v, str) and NAME.match(v) is not None
+
+
+def integer(v, lo: int = 0) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool) and v >= lo
+
+
+def indices(v) -> bool:
+    """A list of unique rollout indices (>= -1)."""
+    return isinstance(v, list) and 0 < len(v) <= 100_000 and all(integer(i, -1) for i in v) and len(set(v)) == len(v)
+
+
+def valid_job(j: dict) -> bool:
+    """The fields of a job this worker reads, checked (docs/protocol.md, "job"); the rest is ignored."""
+    try:
+        theta, sigma = unarr(j["theta"]), unarr(j["sigma"])
+    except Exception:
+        return False
+    return (all(name(j.get(k)) for k in ("run", "epoch", "task")) and integer(j.get("update"))
+            and theta.ndim == 2 and sigma.shape == theta.shape[:1] and indices(j.get("indices"))
+            and isinstance(j.get("assign") or [], list))
+
+
+def valid_assign(a: dict) -> bool:
+    return (all(name(a.get(k)) for k in ("run", "epoch", "worker")) and integer(a.get("update"))
+            and integer(a.get("ticket")) and indices(a.get("indices")) and isinstance(a.get("job"), str)
+            and isinstance(a.get("deadline"), (int, float)) and not isinstance(a.get("deadline"), bool))
 
 
 # --- the task, from its card (docs/protocol.md, "The task card") ---------------------------------------
@@ -204,8 +238,8 @@ class Worker:
         self.jobs: collections.OrderedDict[str, dict] = collections.OrderedDict()  # digest -> job
         self.first: set[tuple] = set()  # (run, epoch, update) whose first broadcast was seen
         self.newest: dict[tuple, int] = {}  # (run, epoch) -> newest update run
-        self.cards: dict[str, dict | None] = {}  # run -> its card (None: none answered)
-        self.models: dict[str, Model] = {}
+        self.cards: dict[tuple, dict | None] = {}  # (run, task) -> its card (None: none answered)
+        self.models: dict[str, Model] = {}  # run -> the model of its card
         self.pubs: dict[str, zenoh.Publisher] = {}
         self.stop = threading.Event()
 
@@ -223,20 +257,21 @@ class Worker:
             if fresh and self.waves:
                 for e in j.get("assign") or []:
                     if isinstance(e, dict) and e.get("worker") == self.me:
-                        self.work.put({**e, "run": j["run"], "epoch": j["epoch"], "update": j["update"],
-                                       "job": digest(b)})
+                        a = {**e, "run": j["run"], "epoch": j["epoch"], "update": j["update"], "job": digest(b)}
+                        if valid_assign(a):
+                            self.work.put(a)
         except Exception as e:  # a malformed job is ignored
             print(f"ignored a job: {e!r}", file=sys.stderr, flush=True)
 
     def on_assign(self, sample: zenoh.Sample) -> None:
         a = unpack(sample.payload.to_bytes(), "assign")
-        if a is not None and a.get("worker") == self.me and isinstance(a.get("indices"), list):
+        if a is not None and valid_assign(a) and a["worker"] == self.me \
+                and str(sample.key_expr) == f"{PREFIX}/run/{a['run']}/assign/{self.me}":
             self.work.put(a)
 
     def remember(self, b: bytes) -> dict | None:
         j = unpack(b, "job")
-        if j is None or not all(isinstance(j.get(k), str) for k in ("run", "epoch", "task")) \
-                or not isinstance(j.get("update"), int):
+        if j is None or not valid_job(j):
             return None
         with self.lock:
             self.jobs.setdefault(digest(b), j)  # the first copy of a digest wins
@@ -265,14 +300,14 @@ class Worker:
         return j
 
     def card_of(self, run: str, task: str) -> dict | None:
-        if run not in self.cards:
+        if (run, task) not in self.cards:
             card = None
             for b in self.get(f"{PREFIX}/run/{run}/card"):
                 c = unpack(b, "card")
                 if c is not None and c.get("run") == run and c.get("task") == task:
                     card = c
-            self.cards[run] = card
-        return self.cards[run]
+            self.cards[(run, task)] = card
+        return self.cards[(run, task)]
 
     def publish(self, run: str, msg: dict) -> None:
         key = f"{PREFIX}/run/{run}/result/{self.me}"
@@ -299,6 +334,8 @@ class Worker:
         j = self.job_of(a)
         if j is None:
             return  # its job is gone (a newer one answers): the learner gives the ticket to someone else
+        if not set(a["indices"]) <= set(j["indices"]):
+            return self.decline(a, "the assignment's indices are not rollouts of its job")
         if self.tasks and j["task"] not in self.tasks:
             return self.decline(a, f"task {j['task']} is not served here")
         card = self.card_of(a["run"], j["task"])

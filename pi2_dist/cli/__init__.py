@@ -18,6 +18,7 @@ COMMAND_MODULES = (
     "pi2_dist.cli.compare",  # compare, table, sweep, plot
     "pi2_dist.cli.render",  # render
     "pi2_dist.cli.bench",  # bench, bench-plot
+    "pi2_dist.cli.conformance",  # conformance
 )
 
 app = typer.Typer(
