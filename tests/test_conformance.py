@@ -57,6 +57,7 @@ def test_conformance_passes_the_reference_and_the_example_workers(router, who, s
     assert rc == 0 and rep["ok"] and all(v in ("pass", "skip") for v in st.values()), rep
 
 
+@pytest.mark.slow  # ~20 s: every rollout is a 0.5 s movement in wall-clock time, plus going home
 def test_conformance_passes_the_simulated_robot(router):
     rc, rep = conformance(router, "robot-sim", f"{PY} -m pi2_dist.cli worker --connect {{connect}} --id {{id}} --robot sim",
                           "--task", "viapoint-2")
@@ -68,7 +69,8 @@ def test_conformance_passes_the_simulated_robot(router):
 
 @pytest.mark.parametrize("mode,broken", [
     ("unknown-task", {"unknown task declined"}),
-    ("before-job", {"assign before its job", "job query (mid-update join)"}),
+    pytest.param("before-job", {"assign before its job", "job query (mid-update join)"},
+                 marks=pytest.mark.slow),  # ~20 s: two tickets wait out their deadlines
     ("cost", {"results equal reference"}),
 ])
 def test_a_broken_worker_fails_exactly_the_rows_it_breaks(router, mode, broken):
