@@ -86,7 +86,8 @@ def fleet(tmp_path, monkeypatch):
     f.close()
 
 
-@pytest.mark.parametrize("task,updates,rollouts,seed", [("viapoint-kin-2", 4, 6, 21), ("phantom-gains", 2, 4, 22)])
+@pytest.mark.parametrize("task,updates,rollouts,seed", [("viapoint-kin-2", 4, 6, 21), ("viapoint-2", 3, 5, 24),
+                                                        ("phantom-gains", 2, 4, 22)])
 def test_example_worker_reproduces_the_in_process_curve(fleet, tmp_path, task, updates, rollouts, seed):
     ep = fleet.router()
     start_example(fleet, "ex-0", "worker.py", ep, "--threads", "2")

@@ -126,3 +126,20 @@ def test_the_learner_serves_the_card_of_its_run(tmp_path):
             (0.0, 0.01), (0.0, 0.2), (0.0, 0.4))]
     finally:
         fleet.close()
+
+
+@pytest.mark.xfail(strict=True, reason="phantom-gains' gain_ratio sums a rollout alone in another order than in a "
+                   "batch (docs/protocol.md, 'Costs'); making it batch-independent changes bits tests/data/curves.json "
+                   "holds (K>=2 rows or the final K=1 row)")
+def test_a_phantom_gains_rollouts_costs_and_metrics_do_not_depend_on_its_batch():
+    """The learner checks a sample of a result's rollouts, often one alone, and compares every metric's bits:
+    a rollout run alone should give the bits it gives in a batch."""
+    from pi2_dist.sim.execute import report_rollouts
+
+    t = registry.make("phantom-gains")
+    kw = dict(run_seed=3, update=1, theta=t.initial_theta(), sigma=t.sigma0(), noise_mode="rollout")
+    batch = report_rollouts(t, indices=[-1, 0, 1, 2], **kw)
+    for k, i in enumerate([-1, 0, 1, 2]):
+        alone = report_rollouts(t, indices=[i], **kw)
+        assert alone[0][0].tobytes() == batch[0][k].tobytes() and alone[1][0] == batch[1][k]
+        assert {m: v[0] for m, v in alone[4].items()} == {m: v[k] for m, v in batch[4].items()}, i

@@ -3,7 +3,7 @@
     python docs/examples/worker.py --connect tcp/127.0.0.1:7447 --id my-worker [--threads 2]
 
 It serves every run on the network whose task card it understands (execution ``planar-arm-kinematic``, or
-``mujoco-gain-schedule`` when the ``mujoco`` package is installed; cost ``viapoint`` or ``phantom-gains``),
+``mujoco-position-servo`` and ``mujoco-gain-schedule`` when the ``mujoco`` package is installed; cost ``viapoint`` or ``phantom-gains``),
 asks the learner for the explicit θ+ε of its rollouts (``noise=params``), takes its first-wave tickets from
 the job (``waves=1``) and the others from ``assign`` messages, fetches a job it missed (it joined
 mid-update, or an assignment came before its job) from the job queryable, declines what it cannot run,
@@ -39,7 +39,7 @@ def executions() -> tuple[str, ...]:
         import mujoco  # noqa: F401
     except ImportError:
         return ("planar-arm-kinematic",)
-    return ("planar-arm-kinematic", "mujoco-gain-schedule")
+    return ("planar-arm-kinematic", "mujoco-position-servo", "mujoco-gain-schedule")
 
 
 def digest(b: bytes) -> str:
@@ -117,7 +117,7 @@ class Model:
         self.scale = np.array(d["forcing_scale"], float)
         self.ex, self.cost = card["execution"], card["cost"]
         self.P = self.cost["params"]
-        if self.ex["kind"] == "mujoco-gain-schedule":
+        if self.ex["kind"].startswith("mujoco-"):
             import mujoco
 
             self.models = [mujoco.MjModel.from_xml_string(x) for x in self.ex["mjcf"]]
@@ -142,6 +142,8 @@ class Model:
         with np.errstate(all="ignore"):
             if self.ex["kind"] == "planar-arm-kinematic":
                 signals, ok = self.kinematic(y, ydd)
+            elif self.ex["kind"] == "mujoco-position-servo":
+                signals, ok = self.position_servo(y)
             else:
                 signals, ok = self.gain_schedule(y, yd)
             q, phi, mets = self.viapoint(signals) if self.cost["kind"] == "viapoint" else self.phantom(signals)
@@ -165,9 +167,49 @@ class Model:
         q[:, k] += P["via_weight"] * err
         return q, np.zeros(q.shape[0]), {"via_error": np.sqrt(err)}
 
-    def gain_schedule(self, y, yd):
+    def simulate(self, m, u: np.ndarray, sensor: str):
+        """One rollout of controls ``u (S, nu)`` in MuJoCo model ``m`` from rest at ``initial_qpos``:
+        ``qpos, qvel (N, nv)`` after each policy step, the sensor at those states ``(N, dim)``, ok."""
         import mujoco
 
+        r, S = self.ex["substeps"], u.shape[0]
+        adr = m.sensor_adr[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SENSOR, sensor)]
+        dim = m.sensor_dim[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SENSOR, sensor)]
+        qpos, qvel, sens = np.empty((self.N, m.nq)), np.empty((self.N, m.nv)), np.empty((self.N, dim))
+        d = mujoco.MjData(m)
+        d.qpos[:] = self.ex["initial_qpos"]
+        ok, t_prev = True, d.time
+        for t in range(S + 1):  # one step more: the sensors of step t+1 are those of the state after step t
+            if ok:
+                d.ctrl[:] = u[min(t, S - 1)]
+                mujoco.mj_step(m, d)
+                ok = not d.warning.number.any() and d.time > t_prev and bool(
+                    np.isfinite(d.qpos).all() and np.isfinite(d.qvel).all() and np.isfinite(d.sensordata).all())
+                t_prev = d.time
+            if t % r == r - 1 and t < S:
+                qpos[t // r], qvel[t // r] = d.qpos, d.qvel
+            if t % r == 0 and t > 0:
+                sens[t // r - 1] = d.sensordata[adr:adr + dim]
+        return qpos, qvel, sens, ok
+
+    def position_servo(self, y):
+        """``mujoco-position-servo``: targets interpolated between policy samples, signals qacc and ee."""
+        m = self.models[0]
+        n, r = y.shape[0], self.ex["substeps"]
+        prev = np.concatenate([np.broadcast_to(self.y0, (n, 1, self.D)), y[:, :-1]], axis=1)
+        w = (np.arange(1, r + 1) / r)[None, None, :, None]
+        u = ((1.0 - w) * prev[:, :, None] + w * y[:, :, None]).reshape(n, self.N * r, self.D)
+        qacc, ee = np.empty((n, self.N, m.nv)), np.empty((n, self.N, 2))
+        ok = np.ones(n, bool)
+        for k in range(n):
+            _, qvel, sens, ok[k] = self.simulate(m, u[k], self.ex["params"]["end_effector_sensor"])
+            prev_v = np.concatenate([np.zeros((1, m.nv)), qvel[:-1]])
+            qacc[k] = (qvel - prev_v) / (r * float(m.opt.timestep))
+            ee[k] = sens[:, :2]
+        qacc[~ok], ee[~ok] = np.nan, np.nan
+        return {"qacc": qacc, "ee": ee}, ok
+
+    def gain_schedule(self, y, yd):
         xp = self.ex["params"]
         kp = 10.0 ** np.clip(y[..., 3:], xp["log_kp_min"], xp["log_kp_max"])
         y0, yd0 = np.nan_to_num(y, nan=0.0, posinf=0.0, neginf=0.0), np.nan_to_num(yd, nan=0.0, posinf=0.0, neginf=0.0)
@@ -176,26 +218,13 @@ class Model:
         ff = kp0 * y0[..., :3] + kd0 * yd0[..., :3]
         r = self.ex["substeps"]
         u = np.repeat(np.stack([ff, kp0, kd0], axis=-1).reshape(y.shape[0], self.N, 9), r, axis=1)
-        n, S, C = y.shape[0], self.N * r, len(self.models)
+        n, C = y.shape[0], len(self.models)
         tip, qvel = np.empty((n, self.N, C, 3)), np.empty((n, self.N, C, 3))
         ok = np.isfinite(y).all(axis=(1, 2)) & np.isfinite(yd).all(axis=(1, 2))
         for c, m in enumerate(self.models):
-            adr = m.sensor_adr[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SENSOR, xp["tip_sensor"])]
             for k in range(n):
-                d = mujoco.MjData(m)
-                d.qpos[:] = self.ex["initial_qpos"]
-                t_prev, frozen = d.time, False
-                for t in range(S + 1):  # one step more: the sensors of step t+1 are those of the state after step t
-                    if not frozen:
-                        d.ctrl[:] = u[k, min(t, S - 1)]
-                        mujoco.mj_step(m, d)
-                        frozen = bool(d.warning.number.any()) or not d.time > t_prev
-                        t_prev = d.time
-                        ok[k] &= not frozen and bool(np.isfinite(d.qvel).all() and np.isfinite(d.sensordata).all())
-                    if t % r == r - 1 and t < S:
-                        qvel[k, t // r, c] = d.qvel
-                    if t % r == 0 and t > 0:
-                        tip[k, t // r - 1, c] = d.sensordata[adr:adr + 3]
+                _, qvel[k, :, c], tip[k, :, c], fine = self.simulate(m, u[k], xp["tip_sensor"])
+                ok[k] &= fine
         return {"tip": tip, "qvel": qvel, "kp": kp}, ok
 
     def phantom(self, s):
@@ -384,7 +413,8 @@ class Worker:
                 print(f"assignment failed: {e!r}", file=sys.stderr, flush=True)
 
     def token(self) -> str:
-        tasks = ",".join(self.tasks) if self.tasks else "viapoint-kin-2,viapoint-kin-10,viapoint-kin-50,phantom-gains"
+        tasks = ",".join(self.tasks) if self.tasks else ",".join(
+            f"viapoint{k}-{d}" for k in ("-kin", "") for d in (2, 10, 50)) + ",phantom-gains"
         return (f"{PREFIX}/worker/{self.me}/kind={self.kind}/concurrency={self.concurrency}/tasks={tasks}"
                 f"/noise=params" + ("/waves=1" if self.waves else ""))
 
