@@ -143,3 +143,32 @@ def test_a_phantom_gains_rollouts_costs_and_metrics_do_not_depend_on_its_batch()
         alone = report_rollouts(t, indices=[i], **kw)
         assert alone[0][0].tobytes() == batch[0][k].tobytes() and alone[1][0] == batch[1][k]
         assert {m: v[0] for m, v in alone[4].items()} == {m: v[k] for m, v in batch[4].items()}, i
+
+
+def test_a_task_whose_card_cannot_be_built_does_not_stop_the_learner(tmp_path, caplog):
+    """The card queryable answers an error instead; the run goes on."""
+    import logging
+
+    from pi2_dist.learner import card as task_card
+    from support.fleet import Fleet
+
+    class NoCard(type(registry.make("viapoint-kin-2"))):
+        def card(self):
+            raise RuntimeError("no card here")
+
+    t = NoCard(2)
+    fleet = Fleet(tmp_path / "procs")
+    try:
+        ep = fleet.router()
+        conf = zenoh.Config()
+        conf.insert_json5("mode", '"client"')
+        conf.insert_json5("connect/endpoints", f'["{ep}"]')
+        conf.insert_json5("scouting/multicast/enabled", "false")
+        with zenoh.open(conf) as s, caplog.at_level(logging.WARNING):
+            q = task_card.serve(s, "broken-card", t, logging.getLogger("test"))
+            replies = list(s.get(keys.card("broken-card"), timeout=2.0))
+            q.undeclare()
+        assert replies and all(r.ok is None and b"no task card" in r.err.payload.to_bytes() for r in replies)
+        assert "has no task card (RuntimeError: no card here)" in caplog.text
+    finally:
+        fleet.close()
