@@ -94,6 +94,12 @@ def test_conformance_without_a_process_to_signal_says_how_to_check_by_hand(route
         assert "skip" in lines["duplicate id refused"] and "by hand" in lines["duplicate id refused"]
         assert "skip" in lines["token withdrawn on SIGTERM"] and "SIGTERM" in lines["token withdrawn on SIGTERM"]
         assert f.procs["w-hand"].poll() is None  # the kit did not stop a worker it did not start
+        # with its pid, the kit stops it and sees the token go
+        p = subprocess.run([*PI2, "conformance", "--connect", router, "--worker", "w-hand", "--timeout", "4", "--json",
+                            "--pid", str(f.procs["w-hand"].pid)], capture_output=True, text=True, timeout=120, env=env())
+        st = statuses(json.loads(p.stdout))
+        assert p.returncode == 0 and st["token withdrawn on SIGTERM"] == "pass", p.stdout + p.stderr
+        assert st["duplicate id refused"] == "skip" and f.procs["w-hand"].wait(20) == 0
     finally:
         f.close()
 
