@@ -381,7 +381,9 @@ def _differs(r: codec.Result, q, phi, status, metrics) -> str:
         return f"status {list(r.status)} != {list(status)}"
     if r.q.tobytes() != np.ascontiguousarray(q, float).tobytes():
         rel = float(np.max(np.abs(r.q - q) / np.maximum(np.abs(q), 1e-300)))
-        return f"q differs (max relative {rel:.1e})"
+        hint = "; the last bits: does the worker integrate the DMP as this kit does? (PI2_DMP_REFERENCE, " \
+               "docs/protocol.md)" if rel < 1e-12 else ""
+        return f"q differs (max relative {rel:.1e}{hint})"
     if r.phi.tobytes() != np.ascontiguousarray(phi, float).tobytes():
         return "phi differs"
     if set(r.metrics) != set(metrics):
