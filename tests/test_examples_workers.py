@@ -17,7 +17,7 @@ from pathlib import Path
 
 import pytest
 
-from support.fleet import curve_rows, env, rollout_rows, wait_for
+from support.fleet import curve_rows, rollout_rows, wait_for
 
 ROOT = Path(__file__).resolve().parents[1]
 EXAMPLES = ROOT / "docs" / "examples"
