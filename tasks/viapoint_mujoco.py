@@ -123,6 +123,11 @@ class MuJoCoViaPointArm(ViaPointArmBase):
         v = metrics.get("via_error")
         return "" if v is None else f"via-point error {100 * v:.2f} cm"
 
+    def card_execution(self) -> dict:
+        """Task card: this arm in MuJoCo, its servo targets interpolated between policy samples."""
+        return {"kind": "mujoco-position-servo", "mjcf": [self.xml], "substeps": self.substeps,
+                "initial_qpos": self._dmp.y0, "params": {"end_effector_sensor": "end_effector"}}
+
     def robot_model(self) -> RobotModel:
         """This arm, its servos tracking the joint targets, for ``--robot sim``."""
         return RobotModel(xml=self.xml, substeps=self.substeps, inertia=self._inertia.copy())

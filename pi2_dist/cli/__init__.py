@@ -24,6 +24,7 @@ COMMAND_MODULES = (
     "pi2_dist.cli.status",  # status
     "pi2_dist.cli.tasks_cmd",  # new-task, check-task
     "pi2_dist.cli.report",  # report
+    "pi2_dist.cli.conformance",  # conformance
 )
 
 def _value_hint(param, ctx=None) -> str | None:

@@ -11,6 +11,7 @@ share one router without seeing each other's traffic::
     pi2/v1/run/<run>/params                   queryable: explicit θ+ε of rollouts (foreign workers)
     pi2/v1/status/worker/<worker>             queryable: the worker's status (pi2 status)
     pi2/v1/status/run/<run>                   queryable: the run's status, answered by its learner
+    pi2/v1/run/<run>/card                     queryable: the run's task card (:mod:`.card`)
 
 Worker capabilities ride in the liveliness key itself (tokens carry no payload). Keys and names come
 from peers: parsing refuses anything malformed with :class:`InvalidName` only, and :func:`printable` is
@@ -195,6 +196,11 @@ def all_results(run: str) -> str:
 
 def params(run: str) -> str:
     return f"{run_prefix(run)}/params"
+
+
+def card(run: str) -> str:
+    """Queryable of the run's task card (what a worker without pi2_dist needs to run the task)."""
+    return f"{run_prefix(run)}/card"
 
 
 def run_of(key: str) -> str | None:
