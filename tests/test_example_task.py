@@ -7,7 +7,9 @@ libosmesa6, which CI installs)."""
 from __future__ import annotations
 
 import csv
+import ctypes.util
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -41,21 +43,32 @@ def test_installed_it_is_registered_and_passes_check_task_and_its_tests(site):
     assert "arm-obstacle" not in pi2(["tasks"], env_with()).stdout  # not installed: not registered
 
 
-def test_it_learns_through_pi2_local_and_renders(site, tmp_path):
-    env = env_with(site, MUJOCO_GL="osmesa", PYOPENGL_PLATFORM="osmesa")
-    out = tmp_path / "run"
+@pytest.fixture(scope="module")
+def run_dir(site, tmp_path_factory):
+    """10 updates of ``pi2 local`` (router, 2 worker processes, learner) on the installed task."""
+    out = tmp_path_factory.mktemp("arm") / "run"
     p = pi2(["local", "--task", "arm-obstacle", "--workers", "2", "--updates", "10", "--rollouts", "10",
-             "--seed", "0", "--out", out, "--no-progress"], env)
+             "--seed", "0", "--out", out, "--no-progress"], env_with(site))
     assert p.returncode == 0, p.stderr[-3000:]
-    with open(out / "curve.csv", newline="") as f:
+    return out
+
+
+def test_it_learns_through_pi2_local(run_dir):
+    with open(run_dir / "curve.csv", newline="") as f:
         rows = list(csv.DictReader(f))
     assert [int(r["update"]) for r in rows] == list(range(11))
     first, last = rows[0], rows[-1]
     assert float(first["clearance"]) < -0.02 < 0.02 < float(last["clearance"])  # through the post, then around it
     assert float(last["cost"]) < 0.01 * float(first["cost"])
 
+
+def test_its_video_renders(site, run_dir, tmp_path):
+    if not (os.environ.get("MUJOCO_GL") or ctypes.util.find_library("OSMesa") or ctypes.util.find_library("EGL")):
+        pytest.skip("no offscreen GL backend: install libosmesa6 (MUJOCO_GL=osmesa) or an EGL driver")
+    gl = os.environ.get("MUJOCO_GL") or ("osmesa" if ctypes.util.find_library("OSMesa") else "egl")
     video = tmp_path / "arm.gif"
-    p = pi2(["render", out, "--out", video, "--width", "96", "--height", "72", "--fps", "10"], env)
+    p = pi2(["render", run_dir, "--out", video, "--width", "96", "--height", "72", "--fps", "10"],
+            env_with(site, MUJOCO_GL=gl, PYOPENGL_PLATFORM=gl))
     assert p.returncode == 0, p.stderr
     import imageio.v2 as imageio
 

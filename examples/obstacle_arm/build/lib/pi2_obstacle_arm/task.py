@@ -13,7 +13,7 @@ the same bits in a batch of any size and any number of threads.
 
 Cost (from the recorded signals only: a robot recording the same signals reuses it)::
 
-    q_t = W_HIT · Σ_points max(0, R + MARGIN − |p − c|)  +  W_ACC · Σ_joints q̈²      every step
+    q_t = W_HIT · Σ_points max(0, r + MARGIN − |p − c|)  +  W_ACC · Σ_joints q̈²      every step (post: c, r)
     φ   = W_REACH · |ee_T − TARGET|²                                               at the end
     control = ½ θᵀ R θ per step with R = CONTROL_WEIGHT · I                        (added by the learner)
 
