@@ -6,17 +6,26 @@ points), in ``SITE``; a process with ``SITE`` on ``PYTHONPATH`` then sees the ta
 from __future__ import annotations
 
 import os
+import shutil
 import subprocess
 import sys
+import tempfile
 from pathlib import Path
 
 PI2 = [sys.executable, "-m", "pi2_dist.cli"]
 
 
 def pip_install(site: Path, *packages: Path) -> None:
-    p = subprocess.run([sys.executable, "-m", "pip", "install", "-q", "--no-deps", "--no-build-isolation",
-                        "--no-index", "--target", str(site), *map(str, packages)],
-                       capture_output=True, text=True, timeout=300)
+    """Install the package directories ``packages`` into ``site``. Each is built from a copy (setuptools
+    builds in the source tree: ``build/``, ``*.egg-info``), so the sources stay as they are."""
+    copies = []
+    with tempfile.TemporaryDirectory() as tmp:
+        for k, pkg in enumerate(packages):
+            copies.append(Path(tmp) / f"{k}-{Path(pkg).name}")
+            shutil.copytree(pkg, copies[-1], ignore=shutil.ignore_patterns("build", "*.egg-info", "__pycache__"))
+        p = subprocess.run([sys.executable, "-m", "pip", "install", "-q", "--no-deps", "--no-build-isolation",
+                            "--no-index", "--target", str(site), *map(str, copies)],
+                           capture_output=True, text=True, timeout=300)
     assert p.returncode == 0, (f"pip could not build the package offline (the venv needs setuptools >= 70.1 or "
                                f"wheel: `make install` puts them in): {p.stderr[-2000:]}")
 
