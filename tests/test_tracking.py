@@ -218,6 +218,9 @@ def test_bad_track_values_are_one_line_and_write_nothing(tmp_path):
         assert not out.exists()
     p = pi2("run", "--task", TASK, "-U", "1", "-K", "4", "--reuse", "2", "--track", "tensorboard")
     assert p.returncode == 2 and "--track needs --out" in p.stderr
+    p = pi2("learner", "--connect", "tcp/127.0.0.1:9", "--task", TASK, "-U", "1", "-K", "4", "--seed", "0",
+            "--out", str(out), "--track", "tensorboard:", "--no-progress")
+    assert p.returncode == 2 and p.stderr.startswith("pi2: error: --track") and not out.exists()
 
 
 def test_missing_extra_says_how_to_install_it(tmp_path):

@@ -363,12 +363,12 @@ def learner_cmd(
     cfg.progress = not no_progress
     _trust_settings(cfg, verify, probation, max_share, verify_seed)
     _setup_logging()
+    track_follow(track, cfg.out, experiment=cfg.task)
     try:
         learner = prepare(cfg, resume=resume is not None)
     except ValueError as e:
         fail(str(e))
     ui = progress.ProgressUI(cfg.updates, enabled=cfg.progress)
-    track_follow(track, cfg.out, experiment=cfg.task)
 
     def go():
         with ui:

@@ -576,16 +576,27 @@ class Tracker:
         with self._lock, tempfile.TemporaryDirectory(prefix="pi2-track-") as tmp:
             try:
                 if self.compare:
-                    self._discover()
+                    try:
+                        self._discover()
+                    except Exception as e:  # noqa: BLE001 - the children found so far are still closed
+                        log.warning("tracking: %s: %s", type(e).__name__, e)
                     for key, c in self.children.items():
-                        c.finish(status, self._figures(c.dir, Path(tmp) / key, run=True), None)
-                    self.top.finish(status, self._figures(self.dir, Path(tmp) / "compare", run=False), None)
+                        self._close(c, status, lambda: self._figures(c.dir, Path(tmp) / key, run=True))
+                    self._close(self.top, status, lambda: self._figures(self.dir, Path(tmp) / "compare", run=False))
                 else:
-                    figs = self._figures(self.dir, Path(tmp) / "figures", run=True)
-                    self.top.finish(status, figs, self._video(Path(tmp)))
+                    # no video of a run that failed or was stopped: rendering would delay the exit
+                    self._close(self.top, status, lambda: self._figures(self.dir, Path(tmp) / "figures", run=True),
+                                (lambda: self._video(Path(tmp))) if status == "FINISHED" else None)
             finally:
                 for s in self.sinks:
                     s.close()
+
+    def _close(self, f: _Followed, status: str, figures, video=None) -> None:
+        """Finish one followed run; an error is a warning (the run directory is complete regardless)."""
+        try:
+            f.finish(status, figures(), video() if video is not None else None)
+        except Exception as e:  # noqa: BLE001 - the command's own result stands
+            log.warning("tracking: closing the tracked run of %s failed: %s: %s", f.dir, type(e).__name__, e)
 
     def _figures(self, d: Path, out: Path, *, run: bool) -> list[Path]:
         if not self.plots or not (d / ("curve.csv" if run else "compare.json")).is_file():
