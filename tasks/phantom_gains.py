@@ -138,12 +138,20 @@ class GainScheduleCost:
 
     def metrics(self, s: Signals) -> dict[str, np.ndarray]:
         kp, tip = s["kp"], _per_condition(s["tip"])
-        inside = kp[:, self.window].mean(axis=(1, 2))
-        outside = kp[:, ~self.window].mean(axis=(1, 2))
+        inside = _row_means(kp[:, self.window])
+        outside = _row_means(kp[:, ~self.window])
         via = np.linalg.norm(tip[:, self.via_step] - VIA_POINT, axis=-1)  # (K,P)
         return {"via_error": via.mean(axis=-1), "via_error_max": via.max(axis=-1),
                 "goal_error": np.linalg.norm(tip[:, -1] - GOAL_POINT, axis=-1).mean(axis=-1),
-                "gain_ratio": inside / outside, "mean_gain": kp.mean(axis=(1, 2))}
+                "gain_ratio": inside / outside, "mean_gain": _row_means(kp)}
+
+
+def _row_means(a: np.ndarray) -> np.ndarray:
+    """The mean of each rollout's entries, ``(K,)``, the same bits whatever K: one contiguous row at a
+    time (numpy's ``mean(axis=(1, 2))`` sums a batch of K rows in another order than a batch of one,
+    and a metric that depends on how rollouts were batched would make honest workers disagree)."""
+    rows = np.ascontiguousarray(a).reshape(len(a), -1)
+    return np.array([r.mean() for r in rows])
 
 
 def via_target(n_steps: int = int(round(DURATION / DT)), dt: float = DT) -> np.ndarray:

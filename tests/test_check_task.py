@@ -19,9 +19,8 @@ NAMES = [e.name for e in registry.entries() if "test" not in e.tags]  # the inst
 #: join this process's registry, which other test modules iterate)
 FAILS = {"broken-random": "determinism", "broken-batch": "batch", "broken-threads": "threads",
          "broken-nan": "noisy", "broken-metric": "shapes"}
-#: phantom-gains' metric gain_ratio is a mean over two axes (kp[:, window].mean(axis=(1, 2))), whose
-#: summation order numpy picks by the batch's shape: a rollout alone and in a batch differ in the last bit
-KNOWN = {"phantom-gains": "its gain_ratio metric differs in the last bit between batch sizes"}
+#: registered tasks known to fail a check, with the reason (none: every built-in task passes)
+KNOWN: dict[str, str] = {}
 
 
 @pytest.fixture(scope="module")

@@ -128,9 +128,6 @@ def test_the_learner_serves_the_card_of_its_run(tmp_path):
         fleet.close()
 
 
-@pytest.mark.xfail(strict=True, reason="phantom-gains' gain_ratio sums a rollout alone in another order than in a "
-                   "batch (docs/protocol.md, 'Costs'); making it batch-independent changes bits tests/data/curves.json "
-                   "holds (K>=2 rows or the final K=1 row)")
 def test_a_phantom_gains_rollouts_costs_and_metrics_do_not_depend_on_its_batch():
     """The learner checks a sample of a result's rollouts, often one alone, and compares every metric's bits:
     a rollout run alone should give the bits it gives in a batch."""

@@ -238,8 +238,13 @@ class Model:
         dist = np.linalg.norm(tip[:, k] - via, axis=-1)
         return q, phi, {"via_error": dist.mean(axis=-1), "via_error_max": dist.max(axis=-1),
                         "goal_error": np.linalg.norm(tip[:, -1] - goal_pt, axis=-1).mean(axis=-1),
-                        "gain_ratio": kp[:, window].mean(axis=(1, 2)) / kp[:, ~window].mean(axis=(1, 2)),
-                        "mean_gain": kp.mean(axis=(1, 2))}
+                        "gain_ratio": row_means(kp[:, window]) / row_means(kp[:, ~window]),
+                        "mean_gain": row_means(kp)}
+
+
+def row_means(a):
+    """Each rollout's mean over its own values in C order: the same bits alone as in any batch."""
+    return np.array([r.mean() for r in np.ascontiguousarray(a).reshape(len(a), -1)])
 
 
 def understood(card: dict | None) -> str:
