@@ -287,7 +287,9 @@ def test_make_certs_gives_each_role_only_its_own_files(tmp_path):
         elif f.suffix in (".key", ".json5") or f.name in ("password", "users.txt"):
             assert _mode(f) == 0o600, f  # a key, a password or a config holding one
     users = dict(ln.split(":", 1) for ln in (d / "router" / "users.txt").read_text().split())
-    assert set(users) == {"pi2-router", "pi2-learner", "pi2-worker-w1", "pi2-worker-w2"}
+    assert set(users) == {"pi2-router", "pi2-learner", "pi2-status", "pi2-worker-w1", "pi2-worker-w2"}
+    assert {f.name for f in (d / "status").iterdir()} == {"ca.pem", "status.pem", "status.key", "user", "password",
+                                                          "status.json5"}
     for w in ("w1", "w2"):
         assert users[f"pi2-worker-{w}"] == (d / "workers" / w / "password").read_text().strip()
     assert users["pi2-worker-w1"] != users["pi2-worker-w2"]
@@ -338,7 +340,7 @@ def test_make_certs_accepts_every_well_formed_id(tmp_path):
         assert subject.strip().endswith(f"CN = pi2-worker-{w}")
     conf = zenoh.Config.from_file(str(certs.directory / "router" / "router.json5"))  # Zenoh takes every rule
     subjects = json.loads(conf.get_json("access_control/subjects"))
-    assert {s["id"] for s in subjects} == {"learner", "router", *(f"worker:{w}" for w in ids)}
+    assert {s["id"] for s in subjects} == {"learner", "router", "status", *(f"worker:{w}" for w in ids)}
 
 
 def test_make_certs_takes_sans_and_options_in_any_order(tmp_path):
@@ -381,8 +383,9 @@ def test_make_certs_moves_an_old_shared_identity_directory(tmp_path):
     assert (d / "router" / "router.pem").read_bytes() == router_pem
     assert (d / "learner" / "learner.key").read_bytes() == learner_key
     assert certs.passwords == {"pi2-learner": pw["pi2-learner"], "pi2-router": pw["pi2-router"],
-                               "pi2-worker-w1": certs.password("worker", "w1")}
-    assert sorted(f.name for f in d.iterdir()) == ["ca.key", "ca.pem", "install-dir", "learner", "router", "workers"]
+                               "pi2-status": certs.password("status"), "pi2-worker-w1": certs.password("worker", "w1")}
+    assert sorted(f.name for f in d.iterdir()) == ["ca.key", "ca.pem", "install-dir", "learner", "router", "status",
+                                                   "workers"]
 
 
 ROUTER_FROM_FILE = """

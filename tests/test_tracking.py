@@ -16,8 +16,8 @@ PI2 = str(Path(sys.executable).with_name("pi2"))
 TASK = "viapoint-kin-2"
 
 
-def pi2(*args, env=None, timeout=180):
-    return subprocess.run([PI2, *args], capture_output=True, text=True, timeout=timeout, env=env)
+def pi2(*args, env=None, timeout=180, cwd=None):
+    return subprocess.run([PI2, *args], capture_output=True, text=True, timeout=timeout, env=env, cwd=cwd)
 
 
 def curve_rows(path):
@@ -216,8 +216,10 @@ def test_bad_track_values_are_one_line_and_write_nothing(tmp_path):
         p = pi2("run", "--task", TASK, "-U", "1", "-K", "4", "--reuse", "2", "--out", str(out), "--track", spec)
         assert p.returncode == 2 and p.stderr.startswith("pi2: error: --track") and len(p.stderr.splitlines()) == 1
         assert not out.exists()
-    p = pi2("run", "--task", TASK, "-U", "1", "-K", "4", "--reuse", "2", "--track", "tensorboard")
-    assert p.returncode == 2 and "--track needs --out" in p.stderr
+    # without --out the run has its default directory, and the tracker follows that one
+    p = pi2("run", "--task", TASK, "-U", "1", "-K", "4", "--reuse", "2", "--track", "tensorboard", cwd=tmp_path)
+    assert p.returncode == 0, p.stderr
+    assert any((tmp_path / "runs").glob("*/tb/events.out.tfevents.*")), sorted(tmp_path.rglob("*"))
     p = pi2("learner", "--connect", "tcp/127.0.0.1:9", "--task", TASK, "-U", "1", "-K", "4", "--seed", "0",
             "--out", str(out), "--track", "tensorboard:", "--no-progress")
     assert p.returncode == 2 and p.stderr.startswith("pi2: error: --track") and not out.exists()

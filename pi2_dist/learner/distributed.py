@@ -43,7 +43,7 @@ from pi2_dist.learner.verify import PROBATION, RATE, Check, Verifier, same_rows
 from pi2_dist.protocol import codec, keys
 from pi2_dist.protocol.keys import printable
 from pi2_dist.learner.scheduler import AcceptedRollout, Scheduler
-from pi2_dist.learner.status import RunReport
+from pi2_dist.learner.status import AFTER_UPDATE_EVERY, RunReport
 from pi2_dist.transport.session import BLOCK, guarded, make_config, open_session
 from pi2_dist.sim.execute import report_rollouts, rollout_params
 
@@ -933,7 +933,7 @@ class DistributedLearner:
         every CHECKPOINT_EVERY s, slow updates such as a robot's each at once) and ``on_update``
         (progress) runs. Should the run stop before, the ``finally`` of :meth:`run` submits the checkpoint."""
         self._submit(writer)
-        self.report.refresh()
+        self.report.refresh(force=False, every=AFTER_UPDATE_EVERY)
         if on_update is not None:
             on_update(row, self)
 

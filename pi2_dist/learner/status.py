@@ -11,12 +11,14 @@ from __future__ import annotations
 import logging
 import time
 from collections import Counter
+from itertools import islice
 
 from pi2_dist.protocol import status as st
 
 log = logging.getLogger("pi2.learner")
 
 REFRESH_EVERY = 1.0  # seconds between snapshots while an update runs
+AFTER_UPDATE_EVERY = 0.25  # and at most this often after updates (a fleet of thousands costs ~ms per snapshot)
 
 
 class RunReport:
@@ -32,11 +34,11 @@ class RunReport:
         if worker in self.missed or len(self.missed) < 4 * st.MAX_LISTED:  # bounded under a flood of ids
             self.missed[worker] += 1
 
-    def refresh(self, state: str = "running", *, force: bool = True) -> None:
-        """A new snapshot (at most every REFRESH_EVERY s unless ``force``). Status is advisory: a
-        failure here is logged once and never stops the run."""
+    def refresh(self, state: str = "running", *, force: bool = True, every: float = REFRESH_EVERY) -> None:
+        """A new snapshot (at most every ``every`` s unless ``force``). Status is advisory: a failure
+        here is logged once and never stops the run."""
         now = time.monotonic()
-        if not force and now - self._at < REFRESH_EVERY:
+        if not force and now - self._at < every:
             return
         self._at = now
         try:
@@ -69,10 +71,11 @@ class RunReport:
             eta_s=st.finite_or_none(eta), cost=st.finite_or_none(row.cost if row else None),
             sigma=st.finite_or_none(row.sigma if row else None),
             via_error=st.finite_or_none(row.metrics.get("via_error") if row else None),
-            workers=tuple(sorted(L.sched.workers))[: st.MAX_LISTED],
+            workers=tuple(sorted(islice(L.sched.workers, st.MAX_LISTED))),
             missed=dict(sorted(worst)),
-            probation=tuple(sorted(w for w, s in standing if not s.trusted and not s.quarantined))[: st.MAX_LISTED],
-            quarantined=tuple(sorted(w for w, s in standing if s.quarantined))[: st.MAX_LISTED],
+            probation=tuple(sorted(islice((w for w, s in standing if not s.trusted and not s.quarantined),
+                                          st.MAX_LISTED))),
+            quarantined=tuple(sorted(islice((w for w, s in standing if s.quarantined), st.MAX_LISTED))),
             reassigned=L.sched.stats.reassigned, rollouts_per_s=max(rate, 0.0))
         return st.fit(snap)
 

@@ -22,7 +22,7 @@ from .keys import KINDS, MAX_TASKS
 
 STATUS_VERSION = 1
 MAX_STATUS_BYTES = 256 << 10  # one reply; a fleet of 1,000 workers' ids in a run's status is ~70 KiB
-MAX_LISTED = 4096  # workers named in one run's status
+MAX_LISTED = 1024  # workers named in one list of a run's status (the first that joined, when there are more)
 
 Name = Annotated[str, Meta(pattern=r"^[A-Za-z0-9_.\-]{1,64}\Z")]  # the protocol's names, no trailing newline
 Count = Annotated[int, Meta(ge=0, le=(1 << 63) - 1)]
