@@ -57,8 +57,7 @@ def test_conformance_passes_the_reference_and_the_example_workers(router, who, s
     assert rc == 0 and rep["ok"] and all(v in ("pass", "skip") for v in st.values()), rep
 
 
-@pytest.mark.slow  # ~20 s: every rollout is a 0.5 s movement in wall-clock time, plus going home
-def test_conformance_passes_the_simulated_robot(router):
+def test_conformance_passes_the_simulated_robot(router):  # ~20 s: each rollout is a 0.5 s movement, in real time
     rc, rep = conformance(router, "robot-sim", f"{PY} -m pi2_dist.cli worker --connect {{connect}} --id {{id}} --robot sim",
                           "--task", "viapoint-2")
     st = statuses(rep)
