@@ -193,7 +193,7 @@ def test_a_huge_fleets_run_status_is_cut_to_fit_and_still_decodes():
     names = tuple(f"worker-{k:057d}" for k in range(st.MAX_LISTED))  # 64 characters each
     big = st.RunStatus(v=1, run="r", task=KIN, algo="pi2", state="running", update=1, updates=2, rollouts=3,
                        elapsed_s=1.0, eta_s=1.0, cost=1.0, sigma=1.0, via_error=None, workers=names,
-                       missed={n: 1 for n in names}, probation=names, quarantined=(), reassigned=0,
+                       missed={n: 1 for n in names}, probation=names, quarantined=names, reassigned=0,
                        rollouts_per_s=1.0)
     assert len(st.encode(big)) > st.MAX_STATUS_BYTES  # as built, a reader would refuse it
     data = st.fit(big)

@@ -152,6 +152,23 @@ class Kit:
                            noise_mode=j.noise_mode, indices=list(req.indices))
         query.reply(keys.params(req.run), codec.encode(codec.Params(req.run, req.epoch, req.update, req.indices, p)))
 
+    def ready(self, timeout: float = 30.0) -> bool:
+        """Wait until the worker's subscriptions to jobs and to its assignments have reached this session
+        (a publisher of a key nobody is known to subscribe to sends nothing): declaring them takes a
+        moment after the token, longer on a loaded machine. Whether all were seen in ``timeout`` s."""
+        pubs = []
+        for run in (self.run, self.other_run):
+            for key in (keys.job(run), keys.assign(run, self.worker)):
+                if key not in self.pubs:
+                    self.pubs[key] = self.s.declare_publisher(key, congestion_control=BLOCK)
+                pubs.append(self.pubs[key])
+        end = time.monotonic() + timeout
+        while not all(p.matching_status.matching for p in pubs):
+            if time.monotonic() > end:
+                return False
+            time.sleep(0.05)
+        return True
+
     def put(self, key: str, payload: bytes) -> None:
         pub = self.pubs.get(key)
         if pub is None:
@@ -429,7 +446,9 @@ def run(connect: list[str], worker: str, task: str, *, start: str | None = None,
         rep.rows.append(kit.token(task))
         if kit.caps is None:
             return rep
-        time.sleep(0.5)  # the worker's subscriptions and the kit's queryables meet at the router
+        if not kit.ready():
+            log.warning("worker %s: its subscriptions to jobs and assignments did not reach the kit in 30 s", worker)
+        time.sleep(0.2)  # and the kit's queryables reach the worker
         for probe in (kit.first_wave, kit.assign_message, kit.assign_before_job, kit.job_query, kit.unknown_fields,
                       kit.unknown_task, kit.other_epoch, kit.new_epoch, kit.malformed):
             rep.rows.append(probe())
