@@ -78,11 +78,12 @@ def run_sweep(cfg: SweepConfig, *, executor: Executor | None = None,
                           annealing=cfg.annealing, alpha=float(alpha), step=step))
              for g, (step, alpha) in enumerate(grid) for s in cfg.seeds]
     n = len(cfg.seeds)
+    position = {id(sp): i for i, sp in enumerate(specs)}
     finished: dict[int, dict] = {}
     by_point: dict[int, dict] = {}
 
     def on_done(sp: RunSpec, r: dict) -> None:  # a grid point is summarized when its last seed ends
-        i = next(i for i, x in enumerate(specs) if x is sp)
+        i = position[id(sp)]
         finished[i] = r
         g = i // n
         if all(k in finished for k in range(g * n, (g + 1) * n)):

@@ -95,19 +95,26 @@ def _num(x, fmt: str, none: str = "—") -> str:
     return none if x is None else format(x, fmt)
 
 
+def _table(title: str, columns, names: tuple[str, ...]):
+    """A borderless table; every column but the ``names`` ones (which shrink first) keeps its header's width."""
+    from rich.table import Table
+
+    t = Table(title=title, title_justify="left", box=None, pad_edge=False)
+    for col, just in columns:
+        t.add_column(col, justify=just, no_wrap=True, overflow="ellipsis", min_width=None if col in names else len(col))
+    return t
+
+
 def render(snap: dict):
     """The snapshot as two rich tables (workers, runs) in one renderable; fits 80 columns for a
     handful of runs (longer names are cut with an ellipsis)."""
     from rich.console import Group
-    from rich.table import Table
     from rich.text import Text
 
-    wt = Table(title=f"workers ({len(snap['workers'])})", title_justify="left", box=None, pad_edge=False)
-    for col, just in (("worker", "left"), ("kind", "left"), ("thr", "right"), ("rollouts/s", "right"),
-                      ("busy", "right"), ("queue", "right"), ("missed", "right"), ("serving", "left"),
-                      ("trust", "left")):
-        wt.add_column(col, justify=just, no_wrap=True, overflow="ellipsis",
-                      min_width=None if col in ("worker", "serving") else len(col))
+    wt = _table(f"workers ({len(snap['workers'])})",
+                (("worker", "left"), ("kind", "left"), ("thr", "right"), ("rollouts/s", "right"), ("busy", "right"),
+                 ("queue", "right"), ("missed", "right"), ("serving", "left"), ("trust", "left")),
+                ("worker", "serving"))
     for w in snap["workers"]:
         trust = ("quarantined" if w["quarantined"] else "probation" if w["probation"] else
                  "?" if w["status"] != "up" else "ok")
@@ -115,12 +122,10 @@ def render(snap: dict):
         busy = "—" if w["busy"] is None else f"{100 * w['busy']:.0f}%"
         wt.add_row(*map(Text, (name, w["kind"], _num(w["threads"], "d"), _num(w["rollouts_per_s"], ".1f"), busy,
                                _num(w["queued"], "d"), str(w["missed"]), ",".join(w["serving"]) or "—", trust)))
-    rt = Table(title=f"runs ({len(snap['runs'])})", title_justify="left", box=None, pad_edge=False)
-    for col, just in (("run", "left"), ("task", "left"), ("updater", "left"), ("update", "right"),
-                      ("cost", "right"), ("via cm", "right"), ("rollouts/s", "right"), ("workers", "right"),
-                      ("ETA", "right")):
-        rt.add_column(col, justify=just, no_wrap=True, overflow="ellipsis",
-                      min_width=None if col in ("run", "task") else len(col))
+    rt = _table(f"runs ({len(snap['runs'])})",
+                (("run", "left"), ("task", "left"), ("updater", "left"), ("update", "right"), ("cost", "right"),
+                 ("via cm", "right"), ("rollouts/s", "right"), ("workers", "right"), ("ETA", "right")),
+                ("run", "task"))
     for r in snap["runs"]:
         eta = ("done" if r["state"] == "done" else "waiting" if r["state"] == "waiting" else "—"
                if r["eta_s"] is None else f"{r['eta_s']:.0f} s" if r["eta_s"] < 600 else f"{r['eta_s'] / 60:.0f} min")
