@@ -1,16 +1,26 @@
 """One variant of ``quadruped-gap`` learned in this process over several seeds, for the exploration table
 of docs/results.md §3 (read the runs with ``scripts/quadruped_check.py``).
 
-A variant is a list of ``NAME=VALUE``: a constant of :mod:`tasks.quadruped_gap` listed in ``TUNABLE``
-(``PIT_CAP=0.02``, ``W_PIT=300``, ``ABD_SIGMA=0``, ``W_FINAL_SPEED=600``, ``SPEED_FREE=0.2``,
-``SETTLE=0.4``, ...), ``sigma`` (the task's σ), or a run setting (``h``, ``reuse``, ``K``, ``U``,
-``annealing``, ``seeds=0,1,2``). With no constants it is ``pi2 run --task quadruped-gap`` bit for bit.
-Each seed's ``curve.csv`` (the columns of ``pi2 run``'s, without the timings) and ``theta.npy`` go to
-``OUT/seedS``.
+A variant is a list of ``NAME=VALUE``:
+
+- a constant of :mod:`tasks.quadruped_gap` listed in ``TUNABLE`` (``PIT_CAP=0.02``, ``W_PIT=300``,
+  ``ABD_SIGMA=0``, ``W_FINAL_SPEED=600``, ``SPEED_FREE=0.2``, ``SETTLE=0.4``, ...);
+- a servo constant of :mod:`tasks.quadruped_model` listed in ``MODEL`` (``qm.KV=2.0``: every joint's
+  damping; ``qm.KV_ABD=3.0``: the hip abduction servos' only);
+- ``sigma`` (the task's σ) or a run setting (``h``, ``reuse``, ``K``, ``U``, ``annealing``, ``decay``,
+  ``seeds=0,1,2``);
+- a change of the task that is not one of its constants (:class:`Variant`): ``starts=M:DX`` (every
+  rollout run from M trunk positions spread evenly over ±DX m around the nominal one, its cost the mean
+  of theirs; the metrics are the nominal start's), ``dist_cap=X`` (the distance term stops paying beyond
+  X m of jump), ``speed_window=W:WEIGHT`` (the final-speed term replaced by WEIGHT per m/s of the trunk's
+  mean speed over the last W steps).
+
+With none of these it is ``pi2 run --task quadruped-gap`` bit for bit. Each seed's ``curve.csv`` (the
+columns of ``pi2 run``'s, without the timings) and ``theta.npy`` go to ``OUT/seedS``.
 
 Usage::
 
-    python scripts/quadruped_sweep.py OUT PIT_CAP=0.02 [h=20] [reuse=0] [seeds=0,1,2,3,4]
+    python scripts/quadruped_sweep.py OUT PIT_CAP=0.02 [h=20] [reuse=0] [starts=3:0.01] [seeds=0,1,2,3,4]
 """
 
 from __future__ import annotations
@@ -27,13 +37,77 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from pi2_dist.learner.inprocess import run_inprocess  # noqa: E402
 from pi2_dist.optim.factory import make_optimizer  # noqa: E402
 from tasks import quadruped_gap as qg  # noqa: E402
+from tasks import quadruped_model as qm  # noqa: E402
 
 #: the constants of tasks.quadruped_gap that a task or its cost reads when it is built or called (others,
 #: e.g. GAP, START_X, DT or the model's TIMESTEP, are bound at import or as default arguments: setting
 #: them here would change a part of the task and not the rest)
 TUNABLE = ("DURATION", "N_BASIS", "SETTLE", "W_EFFORT", "W_TILT", "W_PIT", "PIT_CAP", "W_DIST", "W_LAND",
            "W_FINAL_TILT", "W_FINAL_SPEED", "SPEED_FREE", "ABD_SIGMA", "W_FINAL_HEIGHT")
-RUN = {"seeds": "0,1,2,3,4", "U": "150", "K": "10", "reuse": "5", "h": "10", "annealing": "linear", "sigma": "90"}
+#: the servo constants of tasks.quadruped_model, read when the model's MJCF is written (a task is built)
+MODEL = ("KV", "KV_ABD")
+RUN = {"seeds": "0,1,2,3,4", "U": "150", "K": "10", "reuse": "5", "h": "10", "annealing": "linear",
+       "decay": "0.98", "sigma": "90"}
+VARIANT = {"starts": "1:0", "dist_cap": "inf", "speed_window": "0:0"}
+
+
+class Variant(qg.QuadrupedGap):
+    """``quadruped-gap`` with the table's changes that are not constants of the task (module docstring).
+
+    Rollout ``k`` of a batch runs as rows ``k·M … k·M+M−1``, one per start offset ``dx``; the distance
+    of each row is counted from its own start, and ``q``, ``φ`` are the mean over the M rows.
+    """
+
+    def __init__(self, *, sigma: float, offsets=(0.0,), dist_cap: float = float("inf"),
+                 speed_window: int = 0, speed_weight: float = 0.0) -> None:
+        super().__init__(sigma=sigma)
+        self.offsets = tuple(float(x) for x in offsets)
+        if 0.0 not in self.offsets:
+            raise ValueError("the start offsets must include the nominal start (an odd M)")
+        self.dist_cap, self.speed_window, self.speed_weight = float(dist_cap), int(speed_window), float(speed_weight)
+
+    def execute(self, traj, *, threads: int = 1):
+        M, K = len(self.offsets), traj.y.shape[0]
+        sim = self.simulator()
+        N = traj.y.shape[1] + self.settle_steps
+        s0 = []
+        for dx in self.offsets:
+            qpos = self.initial_qpos()
+            qpos[0] += dx
+            s0.append(sim.initial_state(qpos=qpos))
+        res = sim.run(np.repeat(self.controls(traj), M, axis=0), state0=np.tile(np.stack(s0), (K, 1)),
+                      threads=threads, record_every=1)
+        last = np.arange(qg.SUBSTEPS - 1, N * qg.SUBSTEPS, qg.SUBSTEPS)
+        pts = np.stack([res.sensor(p) for p in qg.POINTS], axis=2)
+        signals = {
+            "trunk_pos": res.sensor("trunk_pos")[:, last], "trunk_z": res.sensor("trunk_z")[:, last],
+            "trunk_vel": res.sensor("trunk_vel")[:, last],
+            "low_z": np.min(pts[..., 2], axis=2).reshape(K * M, N, qg.SUBSTEPS).min(axis=2),
+            "feet_x": np.stack([res.sensor(f)[:, last, 0] for f in qg.FEET], axis=2),
+            "torque": np.concatenate([res.sensor(f"{j}_frc")[:, last] for j in qm.joint_names()], axis=2),
+            "dx": np.tile(np.array(self.offsets), K),
+        }
+        ok = res.ok.reshape(K, M).all(axis=1) & np.all(np.isfinite(traj.y), axis=(1, 2))
+        return signals, ok
+
+    def cost(self, s):
+        M = len(self.offsets)
+        q, phi = self._cost(s)
+        phi = phi + qg.W_DIST * s["dx"]  # the distance of each row from its own start
+        phi = phi + qg.W_DIST * np.maximum(0.0, self._cost.distance(s) - s["dx"] - self.dist_cap)
+        if self.speed_window > 0:
+            speed = np.linalg.norm(s["trunk_vel"], axis=-1)
+            phi = (phi - qg.W_FINAL_SPEED * np.maximum(0.0, speed[:, -1] - qg.SPEED_FREE)
+                   + self.speed_weight * speed[:, -self.speed_window:].mean(axis=1))
+        K = q.shape[0] // M
+        return q.reshape(K, M, -1).mean(axis=1), phi.reshape(K, M).mean(axis=1)
+
+    def metrics(self, s):
+        M = len(self.offsets)
+        m = self._cost.metrics(s)
+        m["jump_distance"] = m["jump_distance"] - s["dx"]
+        nominal = self.offsets.index(0.0)
+        return {k: v.reshape(-1, M)[:, nominal] for k, v in m.items()}
 
 
 def main(argv: list[str]) -> int:
@@ -41,21 +115,35 @@ def main(argv: list[str]) -> int:
         print(__doc__, file=sys.stderr)
         return 2
     out = Path(argv[0])
-    run = dict(RUN)
+    run, var = dict(RUN), dict(VARIANT)
     for a in argv[1:]:
         k, v = a.split("=", 1)
         if k in run:
             run[k] = v
+        elif k in var:
+            var[k] = v
         elif k in TUNABLE:
             setattr(qg, k, type(getattr(qg, k))(float(v)))
+        elif k.startswith("qm.") and k[3:] in MODEL:
+            setattr(qm, k[3:], float(v))
         else:
-            raise SystemExit(f"unknown setting {k!r}; the constants read when a task is built: {', '.join(TUNABLE)}")
+            raise SystemExit(f"unknown setting {k!r}; the constants read when a task is built: {', '.join(TUNABLE)}; "
+                             f"the model's: {', '.join('qm.' + m for m in MODEL)}; run settings: {', '.join(RUN)}; "
+                             f"variants: {', '.join(VARIANT)}")
+    n_starts, spread = var["starts"].split(":")
+    window, weight = var["speed_window"].split(":")
+    changed = var != VARIANT
     for seed in map(int, run["seeds"].split(",")):
         t0 = time.time()
-        task = qg.QuadrupedGap(sigma=float(run["sigma"]))
+        if changed:
+            M, dx = int(n_starts), float(spread)
+            task = Variant(sigma=float(run["sigma"]), offsets=np.linspace(-dx, dx, M) if M > 1 else (0.0,),
+                           dist_cap=float(var["dist_cap"]), speed_window=int(window), speed_weight=float(weight))
+        else:
+            task = qg.QuadrupedGap(sigma=float(run["sigma"]))
         opt = make_optimizer("pi2", task, n_updates=int(run["U"]), n_rollouts=int(run["K"]),
                              n_reuse=int(run["reuse"]), seed=seed, noise_mode="rollout",
-                             annealing=run["annealing"], h=float(run["h"]))
+                             annealing=run["annealing"], decay=float(run["decay"]), h=float(run["h"]))
         curve = run_inprocess(task, opt)
         d = out / f"seed{seed}"
         d.mkdir(parents=True, exist_ok=True)

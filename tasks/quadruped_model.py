@@ -26,6 +26,7 @@ TRUNK_HALF = (0.15, 0.08, 0.03)
 HIP_X, HIP_Y = 0.12, 0.085
 THIGH, SHANK, FOOT_R = 0.15, 0.15, 0.015
 KP, KV, TORQUE = 60.0, 1.2, 8.0
+KV_ABD = None  # damping of the hip abduction servos, Nm s/rad (None: KV, as every other joint)
 PIT_DEPTH = 0.25
 TIMESTEP = 0.002
 
@@ -57,13 +58,17 @@ def _leg(leg: str) -> str:
       </body>"""
 
 
+def _kv(joint: str) -> float:
+    return KV_ABD if KV_ABD is not None and joint.endswith("_abd") else KV
+
+
 def model_xml(gap: float = 0.25, start_x: float = -0.20) -> str:
     """The MJCF text; ``gap`` (m) is the gap width, ``start_x`` the trunk's initial x (front feet
     a few cm before the edge)."""
     hx, hy, hz = TRUNK_HALF
     legs = "".join(_leg(leg) for leg in LEGS)
     acts = "\n".join(
-        f'    <position name="{j}" joint="{j}" kp="{KP}" kv="{KV}" forcerange="-{TORQUE} {TORQUE}"'
+        f'    <position name="{j}" joint="{j}" kp="{KP}" kv="{_kv(j)}" forcerange="-{TORQUE} {TORQUE}"'
         f' ctrlrange="-3 3"/>' for j in joint_names())
     sensors = "\n".join(
         [f'    <framepos name="trunk_pos" objtype="body" objname="trunk"/>',

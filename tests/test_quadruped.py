@@ -124,3 +124,61 @@ def test_pi2_learns_to_clear_the_gap_with_the_defaults():
     assert jump[-1] - jump[0] >= 0.15
     assert np.all(cost[-30:] < cost[0]), cost[-30:]
     assert cost[-1] < cost[0] - 300
+
+
+def _sweep_module():
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "scripts" / "quadruped_sweep.py"
+    spec = importlib.util.spec_from_file_location("quadruped_sweep", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_exploration_variants_of_the_sweep_script():
+    """The experiment-only variants of scripts/quadruped_sweep.py: with one start and nothing capped
+    they are the task; with three starts the cost is the mean of the three single-start costs, each
+    counting the distance from its own start; a distance cap stops paying beyond it."""
+    sw = _sweep_module()
+    base = registry.make("quadruped-gap")
+    p = rollout_params(base, run_seed=3, update=0, theta=base.initial_theta(), sigma=base.sigma0(),
+                       noise_mode="rollout", indices=[-1, 0, 1])
+    ref = base.rollout(p)
+    same = sw.Variant(sigma=90.0).rollout(p)
+    np.testing.assert_array_equal(same.q, ref.q)
+    np.testing.assert_array_equal(same.phi, ref.phi)
+    np.testing.assert_array_equal(same.metrics["clears_gap"], ref.metrics["clears_gap"])
+
+    offs = (-0.01, 0.0, 0.01)
+    three = sw.Variant(sigma=90.0, offsets=offs).rollout(p)
+    singles = []
+    for dx in offs:
+        v = sw.Variant(sigma=90.0)
+        v.offsets = (0.0,)
+        qpos = v.initial_qpos()
+        qpos[0] += dx
+        v.initial_qpos = lambda q=qpos: q.copy()
+        b = v.rollout(p)
+        # the distance term of a start dx counts from it: the single-start task counts it from START_X
+        singles.append((b.q, b.phi + qg.W_DIST * dx, b.metrics["jump_distance"] - dx))
+    np.testing.assert_allclose(three.q, np.mean([s[0] for s in singles], axis=0), rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(three.phi, np.mean([s[1] for s in singles], axis=0), rtol=1e-12, atol=1e-9)
+    np.testing.assert_array_equal(three.metrics["jump_distance"], singles[1][2])
+    assert not np.allclose(singles[0][1], singles[2][1])  # the starts differ (the landing term)
+
+    capped = sw.Variant(sigma=90.0, dist_cap=0.40).rollout(p)
+    jump = ref.metrics["jump_distance"]
+    assert np.any(jump > 0.40) and np.any(jump < 0.40)  # one rollout beyond the cap, others short of it
+    np.testing.assert_allclose(capped.phi - ref.phi, qg.W_DIST * np.maximum(0.0, jump - 0.40), atol=1e-9)
+
+
+def test_abduction_damping_is_the_other_joints_unless_set(monkeypatch):
+    from tasks import quadruped_model as qm
+
+    xml = qm.model_xml(gap=qg.GAP, start_x=qg.START_X)
+    assert xml.count(f'kv="{qm.KV}"') == 12
+    monkeypatch.setattr(qm, "KV_ABD", 3.0)
+    xml3 = qm.model_xml(gap=qg.GAP, start_x=qg.START_X)
+    assert xml3.count('kv="3.0"') == 4 and xml3.count(f'kv="{qm.KV}"') == 8
