@@ -59,8 +59,14 @@ def test_seed_states_equal_numpy_seed_sequence():
 @pytest.mark.parametrize("mode", noise.NOISE_MODES)
 def test_batch_noise_bitwise_equal_reference(mode):
     kw = dict(sigma=np.array([1.0, 2.5, 0.3]), n_steps=20, n_basis=5, mode=mode, active=np.repeat(np.arange(5), 4))
+    for idx in ([noise.EVAL_INDEX, 0, 3, 4, 99], list(range(20)), [noise.EVAL_INDEX, *range(20)], [3, noise.EVAL_INDEX, 5],
+                [noise.EVAL_INDEX]):  # with and without the noiseless row, anywhere; few and >= 16 (vectorized seeding)
+        ref = noise.batch_noise_reference(7, 2, idx, **kw)
+        np.testing.assert_array_equal(noise.batch_noise(7, 2, idx, **kw), ref)
+        out = np.full(ref.shape, np.nan)
+        assert noise.batch_noise(7, 2, idx, out=out, **kw) is out
+        np.testing.assert_array_equal(out, ref)
     idx = [noise.EVAL_INDEX, 0, 3, 4, 99]
-    np.testing.assert_array_equal(noise.batch_noise(7, 2, idx, **kw), noise.batch_noise_reference(7, 2, idx, **kw))
     L = np.broadcast_to(np.tril(np.ones((5, 5))) * 0.3, (3, 5, 5)).copy()
     np.testing.assert_array_equal(noise.batch_noise(7, 2, idx, cov_factor=L, **kw),
                                   noise.batch_noise_reference(7, 2, idx, cov_factor=L, **kw))

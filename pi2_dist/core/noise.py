@@ -188,16 +188,20 @@ def batch_noise(
     if any(i < EVAL_INDEX for i in idx):
         raise ValueError(f"index must be a non-negative integer, got {min(idx)!r}")
     noisy = [r for r, i in enumerate(idx) if i != EVAL_INDEX]
-    rngs = dict(zip(noisy, batch_rngs(run_seed, update, [idx[r] for r in noisy])))
-    for r in range(len(idx)):
-        if r not in rngs:
+    rngs = batch_rngs(run_seed, update, [idx[r] for r in noisy])
+    for r, i in enumerate(idx):
+        if i == EVAL_INDEX:
             out[r] = 0.0
-            continue
-        rng = rngs[r]
-        if mode == "step":
+    if mode == "step":
+        for r, rng in zip(noisy, rngs):
             np.multiply(rng.standard_normal((n_steps, n_dof, n_basis)), sigma[None, :, None], out=out[r])
-        else:  # one draw held over the rollout: scale it once, then broadcast (same products)
-            out[r] = (rng.standard_normal((n_dof, n_basis)) * sigma[:, None])[None]
+    elif noisy:  # one draw held over the rollout: the draws scaled in one product, then broadcast over N
+        z = np.stack([rng.standard_normal((n_dof, n_basis)) for rng in rngs])
+        z *= sigma[None, :, None]
+        if len(noisy) == len(idx):
+            out[...] = z[:, None]
+        else:
+            out[noisy] = z[:, None]
     return out
 
 

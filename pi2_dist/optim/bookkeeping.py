@@ -185,7 +185,7 @@ class RolloutOptimizer(Optimizer):
         seeds, the same bits."""
         b = self._open_batch
         if b is not None and not b.final and (self._prefetched is None or self._prefetched.batch is not b):
-            eps = np.concatenate([self._reuse_eps, self.noise(b)])
+            eps = self._with_reused(self.noise(b))
             try:
                 precomputed = self._precompute(eps)
             except ValueError:  # non-finite ε: tell() raises it where it always did
@@ -204,7 +204,14 @@ class RolloutOptimizer(Optimizer):
         pre, self._prefetched = self._prefetched, None
         if pre is not None and pre.batch is b:
             return pre.eps, pre.precomputed
-        return np.concatenate([self._reuse_eps, self.noise(b)]), None
+        return self._with_reused(self.noise(b)), None
+
+    def _with_reused(self, new_eps: np.ndarray) -> np.ndarray:
+        """ε of the reused rollouts followed by ``new_eps`` (``new_eps`` itself when nothing is reused:
+        a fresh ``(K,N,D,B)`` array costs its page faults again on a VM)."""
+        if len(self._reuse_eps) == 0:
+            return new_eps
+        return np.concatenate([self._reuse_eps, new_eps])
 
     def eval_cost(self, theta: np.ndarray, q: np.ndarray, phi: float) -> float:
         """Noiseless total cost ``φ + Σ_t (q_t + ½ Σ_d θ_dᵀ R θ_d)`` (step 6)."""
