@@ -137,7 +137,9 @@ def main(argv: list[str]) -> int:
         t0 = time.time()
         if changed:
             M, dx = int(n_starts), float(spread)
-            task = Variant(sigma=float(run["sigma"]), offsets=np.linspace(-dx, dx, M) if M > 1 else (0.0,),
+            if M < 1 or M % 2 == 0:
+                raise SystemExit(f"starts=M:DX needs an odd M (the nominal start in the middle), got {M}")
+            task = Variant(sigma=float(run["sigma"]), offsets=dx * np.arange(-(M // 2), M // 2 + 1) / max(1, M // 2),
                            dist_cap=float(var["dist_cap"]), speed_window=int(window), speed_weight=float(weight))
         else:
             task = qg.QuadrupedGap(sigma=float(run["sigma"]))

@@ -62,10 +62,10 @@ def test_batch_noise_bitwise_equal_reference(mode):
     for idx in ([noise.EVAL_INDEX, 0, 3, 4, 99], list(range(20)), [noise.EVAL_INDEX, *range(20)], [3, noise.EVAL_INDEX, 5],
                 [noise.EVAL_INDEX]):  # with and without the noiseless row, anywhere; few and >= 16 (vectorized seeding)
         ref = noise.batch_noise_reference(7, 2, idx, **kw)
-        np.testing.assert_array_equal(noise.batch_noise(7, 2, idx, **kw), ref)
+        np.testing.assert_array_equal(noise.batch_noise(7, 2, idx, **kw).view(np.uint64), ref.view(np.uint64))
         out = np.full(ref.shape, np.nan)
         assert noise.batch_noise(7, 2, idx, out=out, **kw) is out
-        np.testing.assert_array_equal(out, ref)
+        np.testing.assert_array_equal(out.view(np.uint64), ref.view(np.uint64))
     idx = [noise.EVAL_INDEX, 0, 3, 4, 99]
     L = np.broadcast_to(np.tril(np.ones((5, 5))) * 0.3, (3, 5, 5)).copy()
     np.testing.assert_array_equal(noise.batch_noise(7, 2, idx, cov_factor=L, **kw),

@@ -173,6 +173,20 @@ def test_exploration_variants_of_the_sweep_script():
     assert np.any(jump > 0.40) and np.any(jump < 0.40)  # one rollout beyond the cap, others short of it
     np.testing.assert_allclose(capped.phi - ref.phi, qg.W_DIST * np.maximum(0.0, jump - 0.40), atol=1e-9)
 
+    # the cap with several starts: each start's own distance is capped (a distance counted from START_X
+    # would cross the cap at another jump), then the mean is taken
+    both = sw.Variant(sigma=90.0, offsets=offs, dist_cap=0.37).rollout(p)  # θ₀ jumps 0.376 m from each start
+    want = np.mean([s[1] + qg.W_DIST * np.maximum(0.0, s[2] - 0.37) for s in singles], axis=0)
+    np.testing.assert_allclose(both.phi, want, rtol=1e-12, atol=1e-9)
+
+    # the speed window: the final-speed term becomes WEIGHT per m/s of the mean speed over the last W steps
+    win = sw.Variant(sigma=90.0, speed_window=20, speed_weight=300.0)
+    sig, _ = win.execute(base.dmp().run(p))
+    v = np.linalg.norm(sig["trunk_vel"], axis=-1)
+    want = ref.phi - qg.W_FINAL_SPEED * np.maximum(0.0, v[:, -1] - qg.SPEED_FREE) + 300.0 * v[:, -20:].mean(axis=1)
+    np.testing.assert_allclose(win.rollout(p).phi, want, rtol=1e-12, atol=1e-9)
+    assert not np.allclose(want, ref.phi)
+
 
 def test_abduction_damping_is_the_other_joints_unless_set(monkeypatch):
     from tasks import quadruped_model as qm
