@@ -68,27 +68,15 @@ class Variant(qg.QuadrupedGap):
 
     def execute(self, traj, *, threads: int = 1):
         M, K = len(self.offsets), traj.y.shape[0]
-        sim = self.simulator()
-        N = traj.y.shape[1] + self.settle_steps
         s0 = []
         for dx in self.offsets:
             qpos = self.initial_qpos()
             qpos[0] += dx
-            s0.append(sim.initial_state(qpos=qpos))
-        res = sim.run(np.repeat(self.controls(traj), M, axis=0), state0=np.tile(np.stack(s0), (K, 1)),
-                      threads=threads, record_every=1)
-        last = np.arange(qg.SUBSTEPS - 1, N * qg.SUBSTEPS, qg.SUBSTEPS)
-        pts = np.stack([res.sensor(p) for p in qg.POINTS], axis=2)
-        signals = {
-            "trunk_pos": res.sensor("trunk_pos")[:, last], "trunk_z": res.sensor("trunk_z")[:, last],
-            "trunk_vel": res.sensor("trunk_vel")[:, last],
-            "low_z": np.min(pts[..., 2], axis=2).reshape(K * M, N, qg.SUBSTEPS).min(axis=2),
-            "feet_x": np.stack([res.sensor(f)[:, last, 0] for f in qg.FEET], axis=2),
-            "torque": np.concatenate([res.sensor(f"{j}_frc")[:, last] for j in qm.joint_names()], axis=2),
-            "dx": np.tile(np.array(self.offsets), K),
-        }
-        ok = res.ok.reshape(K, M).all(axis=1) & np.all(np.isfinite(traj.y), axis=(1, 2))
-        return signals, ok
+            s0.append(self.simulator().initial_state(qpos=qpos))
+        signals, ok = self.record(np.repeat(self.controls(traj), M, axis=0), np.tile(np.stack(s0), (K, 1)),
+                                  threads=threads)
+        signals["dx"] = np.tile(np.array(self.offsets), K)
+        return signals, ok.reshape(K, M).all(axis=1) & np.all(np.isfinite(traj.y), axis=(1, 2))
 
     def cost(self, s):
         M = len(self.offsets)

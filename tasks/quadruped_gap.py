@@ -233,11 +233,15 @@ class QuadrupedGap(Task):
 
     def execute(self, traj: Trajectory, *, threads: int = 1) -> tuple[Signals, np.ndarray]:
         """Signals of the movement's ``N`` steps and the ``H`` settling steps after it, ``(K, N+H, ...)``."""
-        sim = self.simulator()
-        K = traj.y.shape[0]
-        N = traj.y.shape[1] + self.settle_steps
-        s0 = sim.initial_state(qpos=self.initial_qpos())
-        res = sim.run(self.controls(traj), state0=s0, threads=threads, record_every=1)
+        s0 = self.simulator().initial_state(qpos=self.initial_qpos())
+        signals, ok = self.record(self.controls(traj), s0, threads=threads)
+        return signals, ok & np.all(np.isfinite(traj.y), axis=(1, 2))
+
+    def record(self, ctrl: np.ndarray, state0: np.ndarray, *, threads: int = 1) -> tuple[Signals, np.ndarray]:
+        """Simulate servo targets ``ctrl (K,S,12)`` from ``state0`` (one state, or one per row) and
+        record the cost's signals at the end of each 10 ms step; ``(K,)`` False where it diverged."""
+        res = self.simulator().run(ctrl, state0=state0, threads=threads, record_every=1)
+        K, N = ctrl.shape[0], ctrl.shape[1] // SUBSTEPS
         last = np.arange(SUBSTEPS - 1, N * SUBSTEPS, SUBSTEPS)  # state at the end of each 10 ms step
         pts = np.stack([res.sensor(p) for p in POINTS], axis=2)  # (K,S,P,3)
         low_z = np.min(pts[..., 2], axis=2).reshape(K, N, SUBSTEPS).min(axis=2)
@@ -250,8 +254,7 @@ class QuadrupedGap(Task):
             "torque": np.concatenate([res.sensor(f"{j}_frc")[:, last] for j in qm.joint_names()], axis=2),
             "qpos": res.qpos[:, last],
         }
-        ok = res.ok & np.all(np.isfinite(traj.y), axis=(1, 2))
-        return signals, ok
+        return signals, res.ok
 
     def render_spec(self, theta: np.ndarray) -> RenderSpec:
         """The noiseless rollout of ``theta (D,B)`` seen from the side."""

@@ -198,10 +198,7 @@ def batch_noise(
     elif noisy:  # one draw held over the rollout: the draws scaled in one product, then broadcast over N
         z = np.stack([rng.standard_normal((n_dof, n_basis)) for rng in rngs])
         z *= sigma[None, :, None]
-        if len(noisy) == len(idx):
-            out[...] = z[:, None]
-        else:
-            out[noisy] = z[:, None]
+        out[noisy] = z[:, None]
     return out
 
 
