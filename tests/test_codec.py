@@ -294,6 +294,48 @@ def test_random_maps_and_messages_with_several_faults_get_v1s_outcome(data, expe
     same_as_v1(data, expect)
 
 
+@st.composite
+def results_near_the_small_size(draw):
+    """Valid results padded by a reason to about :data:`codec._SMALL_BYTES`: below it the one pass
+    reads the arrays typed, from it on as array maps of unread values."""
+    fields = draw(message_fields("result"))
+    size = len(encode(build(codec, "result", fields)))
+    pad = max(0, codec._SMALL_BYTES - size + draw(st.integers(-40, 40)))
+    reason = (fields["reason"][0] + "x" * pad)[:codec.MAX_TEXT]
+    return "result", {**fields, "reason": (reason, *fields["reason"][1:])}
+
+
+@settings(max_examples=600, **SETTINGS)
+@given(results_near_the_small_size().flatmap(lambda tm: mutated(tm, st.integers(0, 3))),
+       st.sampled_from([None, "result", ("result", "decline")]))
+def test_results_either_side_of_the_small_size_get_v1s_outcome(data, expect):
+    same_as_v1(data, expect)
+
+
+def _padded(msg, size: int) -> bytes:
+    """``msg`` with its first reason padded so that it encodes to exactly ``size`` bytes."""
+    for pad in range(size):
+        data = encode(codec.Result(**{**msg.__dict__, "reason": ("x" * pad, *msg.reason[1:])}))
+        if len(data) == size:
+            return data
+    raise AssertionError(f"no padding gives {size} bytes")
+
+
+@pytest.mark.parametrize("size", [codec._SMALL_BYTES - 1, codec._SMALL_BYTES])
+def test_the_small_and_the_general_reading_agree_at_the_threshold(size):
+    msg = result(n=2, N=60)
+    data = _padded(msg, size)
+    small = size < codec._SMALL_BYTES
+    assert (type(codec._one_pass(data)) is codec._ResultSmallWire) == small
+    assert same_as_v1(data)[0] == "ok"
+    got = decode(data)
+    assert np.array_equal(got.q, msg.q) and np.array_equal(got.metrics["via_error"], msg.metrics["via_error"],
+                                                           equal_nan=True)
+    bad = codec.Result(**{**msg.__dict__, "q": np.where(np.arange(120).reshape(2, 60) == 97, np.inf, msg.q)})
+    bad_data = data.replace(msg.q.tobytes(), bad.q.tobytes())
+    assert len(bad_data) == size and same_as_v1(bad_data) == ("refused", "finite")
+
+
 @settings(max_examples=300, **SETTINGS)
 @given(st.binary(max_size=400) | st.builds(lambda b: b"\x8f" + b, st.binary(max_size=64)))
 def test_random_bytes_get_v1s_outcome(data):

@@ -140,11 +140,13 @@ class DistributedLearner:
         self.opt = opt
         self.run_id = keys.check_name("run id", cfg.run_id)
         self.epoch = secrets.token_hex(8)  # this learner incarnation; results of an older one are foreign
+        self._result_at = keys.all_results(self.run_id)[:-1]  # a worker's result key is this + its id
+        self._assign_at = keys.assign(self.run_id, "w")[:-1]  # and its assign key this + its id
         self.sched = Scheduler(task.name, task.layout.n_steps, deadline_min=cfg.deadline,
                                robot_time=2.0 * task.layout.duration + 1.0, max_share=cfg.max_share,
                                guard_newcomers=True)
         self.rejects = codec.Rejects(log)
-        self.events: queue.Queue = queue.Queue(maxsize=EVENTS_MAX)  # results, declines
+        self.events = _ResultQueue(EVENTS_MAX, QUEUED_BYTES_MAX)  # results, declines
         self.control: queue.Queue = queue.Queue(maxsize=CONTROL_MAX)  # liveliness
         self.param_queries: queue.Queue = queue.Queue(maxsize=PARAMS_MAX)
         self.verifier = Verifier(cfg.verify, cfg.probation, cfg.verify_seed)
@@ -167,7 +169,6 @@ class DistributedLearner:
         self._params_served: Counter[tuple[str, int]] = Counter()  # (worker, rollout) -> θ+ε served
         self._no_checks: set[str] = set()  # workers that let a check lapse or declined one: not asked again
         self._pick = random.Random(secrets.randbits(64))  # which idle worker checks (not predictable)
-        self._queued_bytes = 0  # payload bytes of the results waiting in ``events``
         self._joins = 0
         self._joins_logged = (0, 0.0)  # (joins, monotonic time) at the last count logged
         self._backups_logged = 0  # backup lines logged in the open update
@@ -225,15 +226,14 @@ class DistributedLearner:
         except codec.CodecError as e:
             self.rejects.add(e.reason, e.detail, f"result on {printable(key)}")
             return
-        if msg.run != self.run_id or key != keys.result(self.run_id, msg.worker):
+        if msg.run != self.run_id or key != self._result_at + msg.worker:  # (msg.worker: a name, checked)
             self.rejects.add("foreign", f"{msg.TYPE} of run {msg.run} from {msg.worker} on {printable(key)}", "result")
         elif msg.epoch != self.epoch:
             self.rejects.add("foreign", f"{msg.TYPE} for another learner incarnation ({msg.epoch})", "result")
-        elif self._queued_bytes + len(payload) > QUEUED_BYTES_MAX:
-            self.rejects.add("queue_full", f"results waiting hold {self._queued_bytes} bytes", "result")
         else:
-            self._queued_bytes += len(payload)
-            self._enqueue(self.events, (msg.TYPE, msg, len(payload)), "result")
+            full = self.events.offer((msg.TYPE, msg, len(payload)))
+            if full:
+                self.rejects.add("queue_full", full, "result")
 
     def _on_liveliness(self, sample: zenoh.Sample) -> None:
         key = str(sample.key_expr)
@@ -250,8 +250,6 @@ class DistributedLearner:
         try:
             q.put_nowait(item)
         except queue.Full:
-            if q is self.events:
-                self._queued_bytes -= item[2]
             self.rejects.add("queue_full", f"{what} queue holds {q.maxsize} events", what)
 
     def _on_job_query(self, query: zenoh.Query) -> None:
@@ -345,7 +343,7 @@ class DistributedLearner:
             self._credit(t.worker)
             a = codec.Assign(self.run_id, self.epoch, self.sched.update, t.worker, t.ticket, t.indices,
                              _seconds_left(t, now), self._job_digest)
-            self._put(keys.assign(self.run_id, t.worker), codec.encode(a))
+            self._put(self._assign_at + t.worker, codec.encode(a))  # (t.worker: a member's checked name)
 
     def _credit(self, worker: str) -> None:
         """A ticket for ``worker``: room for its result (and one replay) in its rate bucket."""
@@ -764,10 +762,9 @@ class DistributedLearner:
         if self._drain_ready():
             return
         try:
-            kind, obj, size = self.events.get(timeout=timeout)
+            kind, obj, _ = self.events.get(timeout=timeout)
         except queue.Empty:
             return
-        self._queued_bytes -= size
         self._handle(kind, obj, time.monotonic())
 
     def _drain_ready(self) -> bool:
@@ -783,7 +780,6 @@ class DistributedLearner:
                 if q is self.param_queries:
                     self._handle("params", item, time.monotonic())
                 elif q is self.events:
-                    self._queued_bytes -= item[2]
                     self._handle(item[0], item[1], time.monotonic())
                 else:
                     self._handle(*item, time.monotonic())
@@ -1095,6 +1091,38 @@ class _Applied:
         if self._by_index is None:
             self._by_index = dict(self.rows)
         return self._by_index.get(index)
+
+
+class _ResultQueue(queue.Queue):
+    """The results and declines waiting for the learner thread, ``(kind, message, payload bytes)``:
+    at most ``maxsize`` of them holding at most ``max_bytes``, both counted under the queue's own lock
+    (Zenoh may run the callbacks that offer on several threads while the learner thread takes)."""
+
+    def __init__(self, maxsize: int, max_bytes: int) -> None:
+        super().__init__(maxsize)
+        self.max_bytes = max_bytes
+        self.bytes = 0  # payload bytes of the events waiting
+
+    def offer(self, item: tuple) -> str | None:
+        """Queue ``item`` without blocking; what is full when it is refused, None when queued."""
+        with self.mutex:
+            if self._qsize() >= self.maxsize:
+                return f"result queue holds {self.maxsize} events"
+            if self.bytes + item[2] > self.max_bytes:
+                return f"results waiting hold {self.bytes} bytes"
+            self._put(item)
+            self.unfinished_tasks += 1
+            self.not_empty.notify()
+        return None
+
+    def _put(self, item: tuple) -> None:  # (under self.mutex, as queue.Queue calls it)
+        self.bytes += item[2]
+        self.queue.append(item)
+
+    def _get(self) -> tuple:  # (under self.mutex)
+        item = self.queue.popleft()
+        self.bytes -= item[2]
+        return item
 
 
 class _Bucket:

@@ -328,6 +328,23 @@ class _ResultWire(Result, tag="result", **_WIRE):
     __post_init__ = _check_decoded
 
 
+# A result of under _SMALL_BYTES bytes — one or a few rollouts, the commonest message — is read in one
+# pass with its arrays typed too: below that size no map can hold more than 1024 entries (each entry
+# takes at least 2 bytes), no list more than MAX_ROLLOUTS and no string 1 MiB, so msgpack-python's
+# limits, which the array maps' unread values had to be held to, cannot be reached. Its checks are
+# spelled out in one function (_check_small_result); like every check of the one pass, a refusal
+# there only sends the message to the v1 reading, which names the reason.
+_SMALL_BYTES = 2048
+
+
+class _ArrayWire(Struct, frozen=True, forbid_unknown_fields=True):
+    """An array map of a small message: a float64 dtype, non-negative dimensions and a bin."""
+
+    dtype: Literal["<f8"]
+    shape: tuple[Annotated[int, Meta(ge=0)], ...]
+    bytes: memoryview
+
+
 class _DeclineWire(Decline, tag="decline", **_WIRE):
     job: OptionalDigest | None = None
     v: Literal[1]
@@ -564,9 +581,81 @@ _STEPS: dict[str, dict[str, tuple]] = {  # field -> (pre, post, each)
 _CHECKED = {t: tuple((name, *_STEPS[t][name]) for name in order if name in _STEPS[t]) for t, order in _ORDER.items()}
 
 
+class _Slow(Exception):
+    """A small result the fast checks do not accept: it is read again the v1 way, which says why."""
+
+
+_UNPACK = [struct.Struct(f"<{k}d").unpack for k in range(_SMALL_BYTES // 8 + 1)]
+_isfinite, _isinf, _lt = math.isfinite, math.isinf, operator.lt
+
+
+def _floats(a: _ArrayWire, n: int) -> tuple:
+    """The ``n`` float64 values of a small message's array (``n * 8`` bytes, or :class:`_Slow`)."""
+    b = a.bytes
+    if len(b) != 8 * n:
+        raise _Slow
+    return _UNPACK[n](b)
+
+
+def _check_small_result(self) -> None:
+    """``__post_init__`` of :class:`_ResultSmallWire`: the result checks of :data:`_STEPS` in one
+    function (which refusal comes first does not matter here: any goes to the v1 reading)."""
+    idx = self.indices
+    n = len(idx)
+    q, phi, start, end = self.q, self.phi, self.start, self.end
+    one = (n,)
+    if (len(set(idx)) != n or len(self.status) != n or len(self.reason) != n or len(q.shape) != 2
+            or q.shape[0] != n or not 1 <= q.shape[1] <= MAX_STEPS or phi.shape != one or start.shape != one
+            or end.shape != one):
+        raise _Slow
+    cost = _floats(q, n * q.shape[1]) + _floats(phi, n)
+    # Their sum is finite exactly when no entry is NaN or infinite and the entries do not overflow,
+    # which a small message's few hundred entries within the bound cannot: with no NaN left, min and
+    # max decide the bound.
+    if not _isfinite(sum(cost)) or not (-MAX_COST <= min(cost) and max(cost) <= MAX_COST):
+        raise _Slow
+    if (q.shape[1] + 1) * MAX_COST >= _HUGE:  # (as in _phi: never, for N <= MAX_STEPS)
+        raise _Slow
+    s, e = _floats(start, n), _floats(end, n)
+    if not all(map(_isfinite, s + e)) or any(map(_lt, e, s)):
+        raise _Slow
+    metrics = {}
+    for k, a in self.metrics.items():
+        if a.shape != one or any(map(_isinf, _floats(a, n))):
+            raise _Slow
+        metrics[k] = np.ndarray(one, _F64, a.bytes)
+    force_setattr(self, "q", np.ndarray(q.shape, _F64, q.bytes))
+    force_setattr(self, "phi", np.ndarray(one, _F64, phi.bytes))
+    force_setattr(self, "metrics", metrics)
+    force_setattr(self, "start", np.ndarray(one, _F64, start.bytes))
+    force_setattr(self, "end", np.ndarray(one, _F64, end.bytes))
+    if self.job is None:
+        force_setattr(self, "job", "")
+
+
+class _ResultSmallWire(Result, tag="result", **_WIRE):
+    q: _ArrayWire
+    phi: _ArrayWire
+    metrics: Annotated[dict[Name, _ArrayWire], Meta(max_length=MAX_METRICS)]
+    start: _ArrayWire
+    end: _ArrayWire
+    job: OptionalDigest | None = None
+    v: Literal[1]
+    __post_init__ = _check_small_result
+
 # --- decoding -------------------------------------------------------------------------------------
-# One pass: the tagged union of every wire form (a union, so that the tag ``type`` is required).
+# One pass: the tagged union of every wire form (a union, so that the tag ``type`` is required); for
+# messages under _SMALL_BYTES, with the result's arrays typed.
 _DECODER = msgspec.msgpack.Decoder(Union[tuple(_WIRES.values())])  # noqa: UP007 (a union built at runtime)
+_PUBLIC[_ResultSmallWire] = _PUBLIC[_ResultWire]  # (the same fields in the same order)
+_SMALL_DECODER = msgspec.msgpack.Decoder(Union[tuple(_ResultSmallWire if w is _ResultWire else w  # noqa: UP007
+                                                      for w in _WIRES.values())])
+
+
+def _one_pass(data: bytes):
+    """The message's wire form, read in one msgspec pass (the small-message reading under
+    :data:`_SMALL_BYTES`); raises on anything it does not accept."""
+    return (_SMALL_DECODER if len(data) < _SMALL_BYTES else _DECODER).decode(data)
 
 
 def decode(data: bytes, expect: tuple[type, ...] | type | None = None) -> Message:
@@ -580,7 +669,7 @@ def decode(data: bytes, expect: tuple[type, ...] | type | None = None) -> Messag
             data = bytes(data)  # the arrays are views of it: it must not change under them
         if _map_entries(data) <= 1024:  # (more only by repeated keys, which the one pass reads as the last)
             try:
-                w = _DECODER.decode(data)
+                w = _one_pass(data)
             except Exception:  # (the reason is found below, in protocol v1's order)
                 pass
             else:
