@@ -14,8 +14,9 @@ is a frozen Struct with the fields programs build and read; its wire form is a s
 fields, and ``msgspec.Meta`` constraints for ranges, lengths and names. A message is decoded in one
 msgspec pass into its wire form; the wire form's ``__post_init__`` runs the checks a type cannot
 state (array contents and shapes against other fields, repeated indices, start before end ...) and
-turns each array map into a read-only numpy view of the message's own bytes (no copy). A message the
-program builds is never validated: only what arrives is.
+turns each array map into a read-only numpy view of the message's own bytes (no copy). A result
+under :data:`_SMALL_BYTES` is read with its arrays typed too and checked in one function, which
+halves its decoding. A message the program builds is never validated: only what arrives is.
 
 Refusal reasons are those of protocol v1's reference decoder, and so is the order in which faults are
 found: the whole message parses as msgpack within fixed limits (``msgpack``: also extension types,
