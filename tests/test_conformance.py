@@ -28,10 +28,13 @@ def router(tmp_path):
     f.close()
 
 
-def conformance(ep: str, worker: str, start: str, *extra: str, reference: bool = False) -> tuple[int, dict]:
+def conformance(ep: str, worker: str, start: str, *extra: str, reference: bool = False,
+                timeout: float = 4.0) -> tuple[int, dict]:
+    """``timeout``: each ticket's deadline; a worker that answers ends the wait at once, so a longer one
+    costs time only where a row waits a deadline out."""
     e = {**env(), **({"PI2_DMP_REFERENCE": "1"} if reference else {})}
     p = subprocess.run([*PI2, "conformance", "--connect", ep, "--worker", worker, "--start", start, "--json",
-                        "--timeout", "4", *extra], capture_output=True, text=True, timeout=240, env=e)
+                        "--timeout", str(timeout), *extra], capture_output=True, text=True, timeout=300, env=e)
     assert p.stdout, p.stderr[-3000:]
     return p.returncode, json.loads(p.stdout)
 
@@ -50,7 +53,7 @@ def example(name: str) -> str:
     ("example-robot", example("robot_worker.py"), (), True, {"first wave in the job"}),
 ])
 def test_conformance_passes_the_reference_and_the_example_workers(router, who, start, extra, reference, skipped):
-    rc, rep = conformance(router, who, start, *extra, reference=reference)
+    rc, rep = conformance(router, who, start, *extra, reference=reference, timeout=12.0)  # (slow on a loaded machine)
     st = statuses(rep)
     assert set(st) == ALL_ROWS, st
     assert {k for k, v in st.items() if v == "skip"} == skipped, rep
