@@ -259,8 +259,18 @@ def _wave_map(w: WaveTicket) -> dict[str, Any]:
             "deadline": float(w.deadline)}
 
 
+# Each message but the job as a Struct of its wire map's entries in order (version, type, fields): a
+# Struct encodes to the same map as the dict of those entries, without building the dict.
+_OUT = {m: msgspec.defstruct(f"_{m.__name__}Out", [("v", int), ("type", str),
+                                                   *((f, Any) for f in m.__struct_fields__)])
+        for m in (Assign, Result, Decline, ParamsRequest, Params)}
+
+
 def encode(msg: Message) -> bytes:
     """msgpack bytes of a message (version and type first, then the fields in order)."""
+    out = _OUT.get(type(msg))
+    if out is not None:
+        return _ENCODER.encode(out(PROTOCOL_VERSION, msg.TYPE, *astuple(msg)))
     body: dict[str, Any] = {"v": PROTOCOL_VERSION, "type": msg.TYPE}
     body.update(zip(msg.__struct_fields__, astuple(msg)))
     if msg.TYPE == "job":
