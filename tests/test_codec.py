@@ -299,8 +299,12 @@ def results_near_the_small_size(draw):
     """Valid results padded by a reason to about :data:`codec._SMALL_BYTES`: below it the one pass
     reads the arrays typed, from it on as array maps of unread values."""
     fields = draw(message_fields("result"))
-    size = len(encode(build(codec, "result", fields)))
-    pad = max(0, codec._SMALL_BYTES - size + draw(st.integers(-40, 40)))
+    n = len(fields["indices"])
+    need = codec._SMALL_BYTES + draw(st.integers(-40, 40)) - len(encode(build(codec, "result", fields)))
+    cols = max(0, need // (8 * n) - 1)  # q widened by ``cols`` steps, the rest in the first reason
+    q = np.concatenate([fields["q"], draw(arrays((n, cols), COST))], axis=1)
+    fields = {**fields, "q": q}
+    pad = max(0, need - 8 * n * cols)
     reason = (fields["reason"][0] + "x" * pad)[:codec.MAX_TEXT]
     return "result", {**fields, "reason": (reason, *fields["reason"][1:])}
 

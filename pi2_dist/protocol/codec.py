@@ -341,8 +341,9 @@ class _ResultWire(Result, tag="result", **_WIRE):
 
 # A result of under _SMALL_BYTES bytes — one or a few rollouts, the commonest message — is read in one
 # pass with its arrays typed too: below that size no map can hold more than 1024 entries (each entry
-# takes at least 2 bytes), no list more than MAX_ROLLOUTS and no string 1 MiB, so msgpack-python's
-# limits, which the array maps' unread values had to be held to, cannot be reached. Its checks are
+# takes at least 2 bytes), no list more than MAX_ROLLOUTS and no string 1 MiB: msgpack-python's
+# limits, to which the general reading holds the array maps by keeping their values unread, cannot
+# be reached, so the arrays' entries may be read as typed Struct fields. Its checks are
 # spelled out in one function (_check_small_result); like every check of the one pass, a refusal
 # there only sends the message to the v1 reading, which names the reason.
 _SMALL_BYTES = 2048
