@@ -57,7 +57,8 @@ def test_conformance_passes_the_reference_and_the_example_workers(router, who, s
     st = statuses(rep)
     assert set(st) == ALL_ROWS, st
     assert {k for k, v in st.items() if v == "skip"} == skipped, rep
-    assert rc == 0 and rep["ok"] and all(v in ("pass", "skip") for v in st.values()), rep
+    assert rc == 0 and rep["ok"] and all(v in ("pass", "skip") for v in st.values()), \
+        [r for r in rep["rows"] if r["status"] not in ("pass", "skip")]
 
 
 def test_conformance_passes_the_simulated_robot(router):  # ~20 s: each rollout is a 0.5 s movement, in real time
@@ -74,6 +75,7 @@ def test_conformance_passes_the_simulated_robot(router):  # ~20 s: each rollout 
     pytest.param("before-job", {"assign before its job", "job query (mid-update join)"},
                  marks=pytest.mark.slow),  # ~20 s: two tickets wait out their deadlines
     ("cost", {"results equal reference"}),
+    pytest.param("sigterm", {"token withdrawn on SIGTERM"}, marks=pytest.mark.slow),  # ~17 s: the row waits 15 s
 ])
 def test_a_broken_worker_fails_exactly_the_rows_it_breaks(router, mode, broken):
     start = f"{PY} {ROOT / 'tests' / 'support' / 'broken_worker.py'} --break {mode} --connect {{connect}} --id {{id}}"

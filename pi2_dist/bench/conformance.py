@@ -490,22 +490,28 @@ def _sigterm(s: zenoh.Session, worker: str, pid: int | None, proc) -> Row:
     if pid is None:
         return Row(name, "skip", "by hand: stop the worker with SIGTERM; `pi2 conformance` run again must then fail "
                                  "its token row (or pass --start CMD / --pid PID)")
-    gone = threading.Event()
+    seen, gone = threading.Event(), threading.Event()
     mine = f"{keys.PREFIX}/worker/{worker}/"
 
     def on_token(sample: zenoh.Sample) -> None:
-        if sample.kind == zenoh.SampleKind.DELETE and str(sample.key_expr).startswith(mine):
-            gone.set()
+        if str(sample.key_expr).startswith(mine):
+            (gone if sample.kind == zenoh.SampleKind.DELETE else seen).set()
 
-    sub = s.liveliness().declare_subscriber(keys.worker_prefix(worker), guarded("liveliness")(on_token))
+    # With its history the subscription first delivers the tokens present: once the worker's has come,
+    # the router knows the subscription and forwards the withdrawal (a subscription still on its way
+    # misses it, as it did on a loaded machine). The token is also looked up every 0.5 s, in case.
+    sub = s.liveliness().declare_subscriber(keys.worker_prefix(worker), guarded("liveliness")(on_token),
+                                            history=True)
     try:
+        seen.wait(10.0)
         t0 = time.monotonic()
         try:
             os.kill(pid, signal.SIGTERM)
         except ProcessLookupError:
             return Row(name, "fail", f"no process {pid}")
-        if not gone.wait(15.0):
-            return Row(name, "fail", "the token was still there 15 s after SIGTERM")
+        while not gone.wait(0.5) and _token_present(s, worker):
+            if time.monotonic() - t0 > 15.0:
+                return Row(name, "fail", "the token was still there 15 s after SIGTERM")
         took = time.monotonic() - t0
         if proc is not None:
             try:

@@ -2,13 +2,15 @@
 
 - ``unknown-task``: answers a ticket of a task it cannot run with a result of zeros instead of declining;
 - ``before-job``: drops an assignment whose job it does not hold yet (no wait, no job query);
-- ``cost``: mis-computes the via-point cost (its weight off by one part in 10¹²).
+- ``cost``: mis-computes the via-point cost (its weight off by one part in 10¹²);
+- ``sigterm``: ignores SIGTERM, so its token stays.
 
     python tests/support/broken_worker.py --break cost --connect tcp/127.0.0.1:7447 --id broken-0
 """
 
 from __future__ import annotations
 
+import signal
 import sys
 from pathlib import Path
 
@@ -18,7 +20,7 @@ import numpy as np  # noqa: E402
 
 import worker  # noqa: E402
 
-MODES = ("unknown-task", "before-job", "cost")
+MODES = ("unknown-task", "before-job", "cost", "sigterm")
 
 
 class Broken(worker.Worker):
@@ -40,6 +42,11 @@ class Broken(worker.Worker):
                 if a["job"] not in self.jobs:
                     return None
         return super().job_of(a)
+
+    def run(self) -> int:
+        if self.mode == "sigterm":
+            signal.signal(signal.SIGTERM, signal.SIG_IGN)  # (main's handler would stop it)
+        return super().run()
 
     def execute(self, a: dict, p):
         m = self.models[a["run"]]
