@@ -53,7 +53,7 @@ def example(name: str) -> str:
     ("example-robot", example("robot_worker.py"), (), True, {"first wave in the job"}),
 ])
 def test_conformance_passes_the_reference_and_the_example_workers(router, who, start, extra, reference, skipped):
-    rc, rep = conformance(router, who, start, *extra, reference=reference, timeout=12.0)  # (slow on a loaded machine)
+    rc, rep = conformance(router, who, start, *extra, reference=reference)
     st = statuses(rep)
     assert set(st) == ALL_ROWS, st
     assert {k for k, v in st.items() if v == "skip"} == skipped, rep
