@@ -623,10 +623,8 @@ def _check_small_result(self) -> None:
     cost = _floats(q, n * q.shape[1]) + _floats(phi, n)
     # Their sum is finite exactly when no entry is NaN or infinite and the entries do not overflow,
     # which a small message's few hundred entries within the bound cannot: with no NaN left, min and
-    # max decide the bound.
+    # max decide the bound, and each rollout's total (_phi's check) is finite with the whole sum.
     if not _isfinite(sum(cost)) or not (-MAX_COST <= min(cost) and max(cost) <= MAX_COST):
-        raise _Slow
-    if (q.shape[1] + 1) * MAX_COST >= _HUGE:  # (as in _phi: never, for N <= MAX_STEPS)
         raise _Slow
     s, e = _floats(start, n), _floats(end, n)
     if not all(map(_isfinite, s + e)) or any(map(_lt, e, s)):
