@@ -112,7 +112,8 @@ def test_bench_smoke_over_real_processes(tmp_path):
     assert w["measured"]["result_B"] > 0 and w["eps_B"] > w["result_B_per_rollout_codec"]
     cap = rep["capacity"][0]
     # the only drops allowed: losing copies of a ticket the scheduler gave to more than one newcomer
-    assert cap["joined"] == 3 and cap["absorb_per_s_cpu"] > 0 and set(cap["dropped"]) <= {"stale", "late"}, cap
+    assert cap["joined"] == 3 and cap["absorb_per_s_cpu"] > 0 and cap["absorb_per_s_thread"] > 0, cap
+    assert set(cap["dropped"]) <= {"stale", "late"}, cap
     assert rep["scaling"][0]["workers"] == 1
     assert rep["work"]["50x10_K10_N250"]["tell_ms"] > 0
     assert any(t["target"].startswith("pi2 local / raw") for t in rep["targets"])

@@ -15,7 +15,10 @@ and sends one result per update (the eval rollout makes one ticket of two). Meas
 - ``absorb_per_s``: result messages per second of the learner's CPU spent on them (its capacity if
   it had a core of its own) and the wall-clock rate at which the burst of W results was absorbed
   (first arrival → last one handled), which on this 2-core machine shares the cores with the router
-  and the fake workers.
+  and the fake workers;
+- ``absorb_per_s_thread``: the same from the learner thread's whole CPU over an update (from one job
+  broadcast to the next: its event loop, queue handling and bookkeeping besides the parts above, and
+  the probe's own clock reads) plus the callback's — the parts' sum leaves the loop out.
 """
 
 from __future__ import annotations
@@ -44,6 +47,7 @@ class _Probe:
         self.codec_wall: list[float] = []
         self.accept_cpu: list[float] = []
         self.assign_cpu: list[float] = []
+        self.update_cpu: list[tuple[int, float]] = []
         self._in_broadcast = False
         self.arrive: dict[int, list[float]] = {}
         self.handled: dict[int, list[float]] = {}
@@ -73,6 +77,7 @@ class _Probe:
         def timed_broadcast(b):  # job + first wave (inside it, or as assign messages): its cost per ticket
             self._in_broadcast = True
             c = time.thread_time()
+            self.update_cpu.append((b.update, c))  # the learner thread's CPU clock as each update starts
             try:
                 broadcast(b)
             finally:
@@ -161,6 +166,9 @@ def run_capacity(cfg: BenchConfig, n_workers: int, *, updates: int | None = None
     n_msgs = sum(n for n, _ in spans)
     wall_rate = per_worker * n_msgs / sum(s for _, s in spans) if spans and sum(s for _, s in spans) > 0 else float("nan")
     per_msg = _med(probe.decode_cpu) + _med(probe.accept_cpu) + _med(probe.assign_cpu)
+    # the learner thread's whole CPU from one update's start to the next (its loop, queues and bookkeeping
+    # too, and the probe's own clock reads), per rollout, plus the callback's: what the parts leave out
+    whole = [c1 - c0 for (u0, c0), (u1, c1) in zip(probe.update_cpu, probe.update_cpu[1:]) if u0 >= 1 and u1 == u0 + 1]
     tell = _med(timed.times[1:])
     K = n_workers * per_worker
     sessions = min(n_workers, P * max(1, cfg.fake_sessions // P))
@@ -175,6 +183,8 @@ def run_capacity(cfg: BenchConfig, n_workers: int, *, updates: int | None = None
         "cpu_per_result_us": round(1e6 * (per_msg / per_worker + tell / (K + 1)), 2),
         "absorb_per_s_cpu": round(1.0 / (per_msg / per_worker + tell / (K + 1)), 1),
         "absorb_per_s_wall": round(wall_rate, 1),
+        "thread_cpu_per_result_us": round(1e6 * (_med(probe.decode_cpu) / per_worker + _med(whole) / (K + 1)), 2),
+        "absorb_per_s_thread": round(1.0 / (_med(probe.decode_cpu) / per_worker + _med(whole) / (K + 1)), 1),
         "results_per_s_end_to_end": round((K + 1) / _med(upd), 1),
         "run_s": round(wall, 2),
         "dropped": learner.rejects.snapshot(),

@@ -61,17 +61,18 @@ def capacity_table(rep: dict) -> str:
     if not caps:
         return ""
     lines = ["| fake workers | sessions | rollouts/result | update ms (median) | ideal ms | decode µs | scheduler µs "
-             "| ticket µs (in the job up to 16, else assign) | tell ms | learner CPU µs/rollout | rollouts/s (its CPU) | burst absorbed /s |",
-             "|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
+             "| ticket µs (in the job up to 16, else assign) | tell ms | learner CPU µs/rollout | rollouts/s (its CPU) | rollouts/s (whole thread) | burst absorbed /s |",
+             "|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for p in caps:
         if "error" in p:
-            lines.append(f"| {p['workers']} | | {p.get('rollouts_per_result', 1)} | failed: {p['error']} |||||||||")
+            lines.append(f"| {p['workers']} | | {p.get('rollouts_per_result', 1)} | failed: {p['error']} ||||||||||")
             continue
         ideal = p["fake_rollout_ms"] * math.ceil(p["rollouts_per_update"] / p["workers"])
         lines.append(f"| {p['workers']} | {p.get('sessions', p['workers'])} | {p.get('rollouts_per_result', 1)} | "
                      f"{p['update_ms']:.2f} | {ideal:g} | {p['decode_us']:.1f} | {p['accept_us']:.1f} | "
                      f"{p['assign_put_us']:.1f} | {p['tell_ms']:.2f} | {p['cpu_per_result_us']:.1f} | "
-                     f"{p['absorb_per_s_cpu']:.0f} | {p['absorb_per_s_wall']:.0f} |")
+                     f"{p['absorb_per_s_cpu']:.0f} | {p.get('absorb_per_s_thread', float('nan')):.0f} | "
+                     f"{p['absorb_per_s_wall']:.0f} |")
     return "\n".join(lines)
 
 

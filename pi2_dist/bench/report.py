@@ -185,8 +185,8 @@ def run_bench(cfg: BenchConfig, *, say: Callable[[str], None] = print, scaling: 
                 say(f"  W={W:4d} failed: {p['error']}")
             else:
                 say(f"  W={W:4d} x{pw:<3d} update {p['update_ms']:8.2f} ms (ideal {p['fake_rollout_ms'] * -(-p['rollouts_per_update'] // W):g}); CPU "
-                    f"{p['cpu_per_result_us']:.1f} us/result → {p['absorb_per_s_cpu']:.0f} results/s; burst absorbed "
-                    f"at {p['absorb_per_s_wall']:.0f}/s")
+                    f"{p['cpu_per_result_us']:.1f} us/result → {p['absorb_per_s_cpu']:.0f} results/s (whole thread "
+                    f"{p['absorb_per_s_thread']:.0f}/s); burst absorbed at {p['absorb_per_s_wall']:.0f}/s")
         rep["capacity"] = pts
     if "work" in sec:
         big = learner_work(50, 10, 10, 250)
