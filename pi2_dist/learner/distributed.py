@@ -772,17 +772,17 @@ class DistributedLearner:
         got = False
         for q in (self.control, self.param_queries, self.events):
             while True:
-                try:
-                    item = q.get_nowait()
-                except queue.Empty:
+                items = _take_all(q)  # one lock for what is queued, not one (and a raised Empty) per event
+                if not items:
                     break
                 got = True
-                if q is self.param_queries:
-                    self._handle("params", item, time.monotonic())
-                elif q is self.events:
-                    self._handle(item[0], item[1], time.monotonic())
-                else:
-                    self._handle(*item, time.monotonic())
+                for item in items:
+                    if q is self.param_queries:
+                        self._handle("params", item, time.monotonic())
+                    elif q is self.events:
+                        self._handle(item[0], item[1], time.monotonic())
+                    else:
+                        self._handle(*item, time.monotonic())
         return got
 
     def _tell(self, b):
@@ -867,7 +867,8 @@ class DistributedLearner:
         return rows
 
     def _queue_rollouts(self, update: int, rows) -> None:
-        self._rows.extend([update, i, r.worker, repr(r.start), repr(r.end), r.status] for i, r in rows)
+        # (start and end as floats: the csv writer, on the writer thread, writes them as repr would)
+        self._rows.extend([update, i, r.worker, r.start, r.end, r.status] for i, r in rows)
         self._rows_queued += len(rows)
 
     def _write_rollouts(self, upto: int) -> None:
@@ -1123,6 +1124,16 @@ class _ResultQueue(queue.Queue):
         item = self.queue.popleft()
         self.bytes -= item[2]
         return item
+
+
+def _take_all(q: queue.Queue) -> list:
+    """Everything waiting in ``q`` (oldest first), taken under its lock at once; room is signalled
+    as ``get`` would."""
+    with q.mutex:
+        items = [q._get() for _ in range(q._qsize())]
+        if items:
+            q.not_full.notify_all()
+    return items
 
 
 class _Bucket:
