@@ -17,8 +17,9 @@ and sends one result per update (the eval rollout makes one ticket of two). Meas
   (first arrival → last one handled), which on this 2-core machine shares the cores with the router
   and the fake workers;
 - ``absorb_per_s_thread``: the same from the learner thread's whole CPU over an update (from one job
-  broadcast to the next: its event loop, queue handling and bookkeeping besides the parts above, and
-  the probe's own clock reads) plus the callback's — the parts' sum leaves the loop out.
+  broadcast to the next: its event loop, queue handling and bookkeeping besides the parts above) plus
+  the callback's — the parts' sum leaves the loop out. It comes from a run of its own
+  (``parts=False``), since the parts' clock reads (a microsecond each on a VM) would count in it.
 """
 
 from __future__ import annotations
@@ -42,7 +43,7 @@ log = logging.getLogger("pi2.bench")
 class _Probe:
     """Times the learner's result path from outside (instance attributes shadow its methods)."""
 
-    def __init__(self, learner) -> None:
+    def __init__(self, learner, parts: bool = True) -> None:
         self.decode_cpu: list[float] = []
         self.codec_wall: list[float] = []
         self.accept_cpu: list[float] = []
@@ -71,8 +72,16 @@ class _Probe:
             return out
 
         learner._on_result = timed_on_result
-        learner._handle = timed_handle
         broadcast, put = learner._broadcast, learner._put
+        if not parts:  # the learner thread's whole CPU only: one clock read as each update starts
+            def marked_broadcast(b):
+                self.update_cpu.append((b.update, time.thread_time()))
+                broadcast(b)
+
+            learner._broadcast = marked_broadcast
+            self._decode = dist.codec.decode
+            return
+        learner._handle = timed_handle
 
         def timed_broadcast(b):  # job + first wave (inside it, or as assign messages): its cost per ticket
             self._in_broadcast = True
@@ -110,9 +119,12 @@ def _med(xs) -> float:
     return statistics.median(xs) if xs else float("nan")
 
 
-def run_capacity(cfg: BenchConfig, n_workers: int, *, updates: int | None = None, per_worker: int = 1) -> dict:
+def run_capacity(cfg: BenchConfig, n_workers: int, *, updates: int | None = None, per_worker: int = 1,
+                 parts: bool = True) -> dict:
     """One point of the capacity curve: ``n_workers`` fake workers in ``cfg.fake_processes`` processes
-    (at most ``cfg.fake_sessions`` Zenoh sessions in all), ``per_worker`` rollouts per worker and update."""
+    (at most ``cfg.fake_sessions`` Zenoh sessions in all), ``per_worker`` rollouts per worker and update.
+    ``parts=False`` times only the callback and the learner thread's whole CPU per update (no clock
+    reads around the parts on the learner thread): ``absorb_per_s_thread`` without the probe's cost."""
     from pi2_dist.core import registry
 
     U = updates or cfg.fake_updates
@@ -140,8 +152,8 @@ def run_capacity(cfg: BenchConfig, n_workers: int, *, updates: int | None = None
                                       deadline=60.0, verify=0.0, probation=0, max_share=1.0)
             # (the fake workers answer with made-up costs: checks would quarantine every one of them)
             learner = dist.prepare(lcfg)
-            timed = TimedTell(learner.opt)
-            probe = _Probe(learner)
+            timed = TimedTell(learner.opt) if parts else None
+            probe = _Probe(learner, parts)
             pi2_log = logging.getLogger("pi2")
             level = pi2_log.level
             pi2_log.setLevel(logging.WARNING)
@@ -165,12 +177,14 @@ def run_capacity(cfg: BenchConfig, n_workers: int, *, updates: int | None = None
             spans.append((len(h), max(h) - min(h)))
     n_msgs = sum(n for n, _ in spans)
     wall_rate = per_worker * n_msgs / sum(s for _, s in spans) if spans and sum(s for _, s in spans) > 0 else float("nan")
-    per_msg = _med(probe.decode_cpu) + _med(probe.accept_cpu) + _med(probe.assign_cpu)
-    # the learner thread's whole CPU from one update's start to the next (its loop, queues and bookkeeping
-    # too, and the probe's own clock reads), per rollout, plus the callback's: what the parts leave out
-    whole = [c1 - c0 for (u0, c0), (u1, c1) in zip(probe.update_cpu, probe.update_cpu[1:]) if u0 >= 1 and u1 == u0 + 1]
-    tell = _med(timed.times[1:])
     K = n_workers * per_worker
+    whole = [c1 - c0 for (u0, c0), (u1, c1) in zip(probe.update_cpu, probe.update_cpu[1:]) if u0 >= 1 and u1 == u0 + 1]
+    thread_s = _med(probe.decode_cpu) / per_worker + _med(whole) / (K + 1)
+    if not parts:
+        return {"workers": n_workers, "rollouts_per_result": per_worker, "joined": joined,
+                "thread_cpu_per_result_us": round(1e6 * thread_s, 2), "absorb_per_s_thread": round(1.0 / thread_s, 1)}
+    per_msg = _med(probe.decode_cpu) + _med(probe.accept_cpu) + _med(probe.assign_cpu)
+    tell = _med(timed.times[1:])
     sessions = min(n_workers, P * max(1, cfg.fake_sessions // P))
     return {
         "workers": n_workers, "sessions": sessions, "joined": joined, "rollouts_per_update": K + 1,
@@ -183,8 +197,8 @@ def run_capacity(cfg: BenchConfig, n_workers: int, *, updates: int | None = None
         "cpu_per_result_us": round(1e6 * (per_msg / per_worker + tell / (K + 1)), 2),
         "absorb_per_s_cpu": round(1.0 / (per_msg / per_worker + tell / (K + 1)), 1),
         "absorb_per_s_wall": round(wall_rate, 1),
-        "thread_cpu_per_result_us": round(1e6 * (_med(probe.decode_cpu) / per_worker + _med(whole) / (K + 1)), 2),
-        "absorb_per_s_thread": round(1.0 / (_med(probe.decode_cpu) / per_worker + _med(whole) / (K + 1)), 1),
+        "probed_thread_cpu_per_result_us": round(1e6 * thread_s, 2),  # (the learner thread's whole CPU, the
+        # parts' clock reads included; a run with parts=False gives it without them)
         "results_per_s_end_to_end": round((K + 1) / _med(upd), 1),
         "run_s": round(wall, 2),
         "dropped": learner.rejects.snapshot(),

@@ -177,6 +177,10 @@ def run_bench(cfg: BenchConfig, *, say: Callable[[str], None] = print, scaling: 
         for W, pw in runs:
             try:
                 p = run_capacity(cfg, W, per_worker=pw)
+                # the learner thread's whole CPU, from a run of its own without the parts' clock reads
+                light = run_capacity(cfg, W, per_worker=pw, parts=False)
+                p["thread_cpu_per_result_us"] = light["thread_cpu_per_result_us"]
+                p["absorb_per_s_thread"] = light["absorb_per_s_thread"]
             except Exception as e:  # report the point as failed, keep the rest of the bench
                 log.exception("capacity point W=%d failed", W)
                 p = {"workers": W, "rollouts_per_result": pw, "error": f"{type(e).__name__}: {e}"}
@@ -234,6 +238,9 @@ def targets(rep: dict) -> list[dict]:
     for pw in sorted({p.get("rollouts_per_result", 1) for p in caps}):
         best = max(p["absorb_per_s_cpu"] for p in caps if p.get("rollouts_per_result", 1) == pw)
         add(f"learner absorbs rollouts/s, {pw} per result message (its CPU)", best, ">= 20000", best >= 20000)
+        whole = max((p["absorb_per_s_thread"] for p in caps if p.get("rollouts_per_result", 1) == pw
+                     and "absorb_per_s_thread" in p), default=float("nan"))
+        add(f"the same, the learner thread's whole CPU ({pw} per result message)", whole, ">= 20000", whole >= 20000)
     w = rep.get("work", {})
     if w:
         big = w["50x10_K10_N250"]["tell_ms"]
