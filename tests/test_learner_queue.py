@@ -5,12 +5,10 @@ its count)."""
 from __future__ import annotations
 
 import queue
-import threading
-import time
 
 import pytest
 
-from pi2_dist.learner.distributed import _ResultQueue, _take_all
+from pi2_dist.learner.distributed import _ResultQueue
 
 
 def test_it_refuses_past_either_bound_and_frees_room_as_events_are_taken():
@@ -27,23 +25,14 @@ def test_it_refuses_past_either_bound_and_frees_room_as_events_are_taken():
         q.get_nowait()
 
 
-def test_taking_everything_at_once_keeps_the_order_frees_the_bytes_and_wakes_a_waiting_put():
-    q = _ResultQueue(2, 100)
+def test_a_batch_taken_at_once_keeps_its_order_and_counts_against_both_bounds_until_handled():
+    q = _ResultQueue(3, 100)
     assert q.offer(("result", "a", 30)) is None and q.offer(("result", "b", 50)) is None
-    assert _take_all(q) == [("result", "a", 30), ("result", "b", 50)] and q.bytes == 0 and q.qsize() == 0
-    assert _take_all(q) == []
-    control = queue.Queue(maxsize=1)  # the liveliness queue is a plain one: a put blocked on its bound
-    control.put("up")
-    done = threading.Event()
-
-    def put_second() -> None:
-        control.put("down", timeout=5)
-        done.set()
-
-    t = threading.Thread(target=put_second)
-    t.start()
-    time.sleep(0.2)  # the second put is waiting for room
-    assert not done.is_set()
-    assert _take_all(control) == ["up"]
-    assert done.wait(5) and _take_all(control) == ["down"]
-    t.join()
+    batch = q.take_all()
+    assert [e[1] for e in batch] == ["a", "b"] and q.qsize() == 0 and q.take_all() == []
+    assert "bytes" in q.offer(("result", "c", 21))  # 80 bytes in hand + 21 > 100
+    assert q.offer(("result", "c", 20)) is None
+    assert "3 events" in q.offer(("decline", "d", 0))  # 2 in hand + 1 waiting
+    q.handled(batch)
+    assert q.bytes == 20 and q.offer(("decline", "d", 0)) is None and q.offer(("decline", "e", 0)) is None
+    assert [e[1] for e in q.take_all()] == ["c", "d", "e"]

@@ -177,13 +177,21 @@ def run_bench(cfg: BenchConfig, *, say: Callable[[str], None] = print, scaling: 
         for W, pw in runs:
             try:
                 p = run_capacity(cfg, W, per_worker=pw)
-                # the learner thread's whole CPU, from a run of its own without the parts' clock reads
-                light = run_capacity(cfg, W, per_worker=pw, parts=False)
-                p["thread_cpu_per_result_us"] = light["thread_cpu_per_result_us"]
-                p["absorb_per_s_thread"] = light["absorb_per_s_thread"]
             except Exception as e:  # report the point as failed, keep the rest of the bench
                 log.exception("capacity point W=%d failed", W)
                 p = {"workers": W, "rollouts_per_result": pw, "error": f"{type(e).__name__}: {e}"}
+            if "error" not in p:  # the learner thread's whole CPU: a run of its own, without the parts' clock reads
+                try:
+                    light = run_capacity(cfg, W, per_worker=pw, parts=False)
+                except Exception as e:
+                    log.exception("capacity point W=%d (the learner thread's whole CPU) failed", W)
+                    light = {"error": f"{type(e).__name__}: {e}"}
+                if light.get("joined") == p["joined"]:
+                    p["thread_cpu_per_result_us"] = light["thread_cpu_per_result_us"]
+                    p["absorb_per_s_thread"] = light["absorb_per_s_thread"]
+                else:  # (failed, or fewer fake workers joined: not the same point)
+                    p["absorb_per_s_thread"] = float("nan")
+                    p["thread_error"] = light.get("error", f"{light.get('joined')} of {W} fake workers joined")
             pts.append(p)
             if "error" in p:
                 say(f"  W={W:4d} failed: {p['error']}")
@@ -239,7 +247,8 @@ def targets(rep: dict) -> list[dict]:
         best = max(p["absorb_per_s_cpu"] for p in caps if p.get("rollouts_per_result", 1) == pw)
         add(f"learner absorbs rollouts/s, {pw} per result message (its CPU)", best, ">= 20000", best >= 20000)
         whole = max((p["absorb_per_s_thread"] for p in caps if p.get("rollouts_per_result", 1) == pw
-                     and "absorb_per_s_thread" in p), default=float("nan"))
+                     and p.get("absorb_per_s_thread", float("nan")) == p.get("absorb_per_s_thread")),
+                    default=float("nan"))  # (a NaN, a point whose second run failed, left out)
         add(f"the same, the learner thread's whole CPU ({pw} per result message)", whole, ">= 20000", whole >= 20000)
     w = rep.get("work", {})
     if w:

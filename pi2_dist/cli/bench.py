@@ -41,7 +41,7 @@ def bench_cmd(
     tiny_task: str = typer.Option("viapoint-kin-2", "--tiny-task", help="task of the update-latency measurement"),
     tiny_rollouts: int = typer.Option(4, "--tiny-rollouts", help="K of the update-latency measurement"),
     tiny_updates: int = typer.Option(60, "--tiny-updates", help="updates of the update-latency measurement"),
-    fake_workers: str = typer.Option("1,10,50,100,250,500", "--fake-workers", help="fake worker counts (capacity)"),
+    fake_workers: str = typer.Option("1,10,50,100,250,500", "--fake-workers", help="fake worker counts (capacity; each point runs twice: its parts timed, then the learner thread's whole CPU)"),
     fake_processes: int = typer.Option(4, "--fake-processes", help="processes holding the fake workers"),
     fake_sessions: int = typer.Option(100, "--fake-sessions", help="Zenoh sessions for all fake workers"),
     fake_per_worker: str = typer.Option("1,10", "--fake-per-worker",

@@ -770,19 +770,27 @@ class DistributedLearner:
     def _drain_ready(self) -> bool:
         """Handle everything queued, without waiting; whether there was anything."""
         got = False
-        for q in (self.control, self.param_queries, self.events):
+        for q in (self.control, self.param_queries):
             while True:
-                items = _take_all(q)  # one lock for what is queued, not one (and a raised Empty) per event
-                if not items:
+                try:
+                    item = q.get_nowait()
+                except queue.Empty:
                     break
                 got = True
-                for item in items:
-                    if q is self.param_queries:
-                        self._handle("params", item, time.monotonic())
-                    elif q is self.events:
-                        self._handle(item[0], item[1], time.monotonic())
-                    else:
-                        self._handle(*item, time.monotonic())
+                if q is self.param_queries:
+                    self._handle("params", item, time.monotonic())
+                else:
+                    self._handle(*item, time.monotonic())
+        while True:  # the results: one lock for what is queued, not one get (and a raised Empty) per event
+            items = self.events.take_all()
+            if not items:
+                break
+            got = True
+            try:
+                for kind, obj, _ in items:
+                    self._handle(kind, obj, time.monotonic())
+            finally:
+                self.events.handled(items)
         return got
 
     def _tell(self, b):
@@ -867,7 +875,8 @@ class DistributedLearner:
         return rows
 
     def _queue_rollouts(self, update: int, rows) -> None:
-        # (start and end as floats: the csv writer, on the writer thread, writes them as repr would)
+        # (start and end as the Python floats Scheduler.accept makes of them: the csv writer, on the
+        # writer thread, writes a float as repr does)
         self._rows.extend([update, i, r.worker, r.start, r.end, r.status] for i, r in rows)
         self._rows_queued += len(rows)
 
@@ -1097,17 +1106,19 @@ class _Applied:
 class _ResultQueue(queue.Queue):
     """The results and declines waiting for the learner thread, ``(kind, message, payload bytes)``:
     at most ``maxsize`` of them holding at most ``max_bytes``, both counted under the queue's own lock
-    (Zenoh may run the callbacks that offer on several threads while the learner thread takes)."""
+    (Zenoh may run the callbacks that offer on several threads while the learner thread takes). A
+    batch taken with :meth:`take_all` counts against both bounds until :meth:`handled`."""
 
     def __init__(self, maxsize: int, max_bytes: int) -> None:
         super().__init__(maxsize)
         self.max_bytes = max_bytes
-        self.bytes = 0  # payload bytes of the events waiting
+        self.bytes = 0  # payload bytes of the events waiting or in hand
+        self.in_hand = 0  # events taken by take_all and not yet handled
 
     def offer(self, item: tuple) -> str | None:
         """Queue ``item`` without blocking; what is full when it is refused, None when queued."""
         with self.mutex:
-            if self._qsize() >= self.maxsize:
+            if self._qsize() + self.in_hand >= self.maxsize:
                 return f"result queue holds {self.maxsize} events"
             if self.bytes + item[2] > self.max_bytes:
                 return f"results waiting hold {self.bytes} bytes"
@@ -1125,15 +1136,22 @@ class _ResultQueue(queue.Queue):
         self.bytes -= item[2]
         return item
 
+    def take_all(self) -> list[tuple]:
+        """Every event waiting, oldest first, under one acquisition of the lock; they stay counted
+        against the bounds until :meth:`handled` (nobody waits for room: :meth:`offer` refuses)."""
+        with self.mutex:
+            items = list(self.queue)
+            self.queue.clear()
+            self.in_hand += len(items)
+        return items
 
-def _take_all(q: queue.Queue) -> list:
-    """Everything waiting in ``q`` (oldest first), taken under its lock at once; room is signalled
-    as ``get`` would."""
-    with q.mutex:
-        items = [q._get() for _ in range(q._qsize())]
-        if items:
-            q.not_full.notify_all()
-    return items
+    def handled(self, items: list[tuple]) -> None:
+        """The events of a :meth:`take_all` batch are done with: their room is free again."""
+        with self.mutex:
+            self.in_hand -= len(items)
+            self.bytes -= sum(item[2] for item in items)
+
+
 
 
 class _Bucket:
