@@ -13,7 +13,9 @@ A variant is a list of ``NAME=VALUE``:
   rollout run from M trunk positions spread evenly over ±DX m around the nominal one, its cost the mean
   of theirs; the metrics are the nominal start's), ``dist_cap=X`` (the distance term stops paying beyond
   X m of jump), ``speed_window=W:WEIGHT`` (the final-speed term replaced by WEIGHT per m/s of the trunk's
-  mean speed over the last W steps).
+  mean speed over the last W steps), ``frictions=S1,S2,...`` (every rollout run under several contact
+  frictions: each geom's sliding friction times each S, one of them 1; its cost the mean of theirs, its
+  metrics those at S = 1).
 
 With none of these it is ``pi2 run --task quadruped-gap`` bit for bit. Each seed's ``curve.csv`` (the
 columns of ``pi2 run``'s, without the timings) and ``theta.npy`` go to ``OUT/seedS``.
@@ -48,7 +50,7 @@ TUNABLE = ("DURATION", "N_BASIS", "SETTLE", "W_EFFORT", "W_TILT", "W_PIT", "PIT_
 MODEL = ("KV", "KV_ABD")
 RUN = {"seeds": "0,1,2,3,4", "U": "150", "K": "10", "reuse": "5", "h": "10", "annealing": "linear",
        "decay": "0.98", "sigma": "90"}
-VARIANT = {"starts": "1:0", "dist_cap": "inf", "speed_window": "0:0"}
+VARIANT = {"starts": "1:0", "dist_cap": "inf", "speed_window": "0:0", "frictions": "1"}
 
 
 class Variant(qg.QuadrupedGap):
@@ -98,6 +100,52 @@ class Variant(qg.QuadrupedGap):
         return {k: v.reshape(-1, M)[:, nominal] for k, v in m.items()}
 
 
+class _Scaled(qg.QuadrupedGap):
+    """``quadruped-gap`` with every geom's sliding friction times ``scale`` (MuJoCo takes the larger of
+    the two geoms' at a contact, so every contact's friction scales with it)."""
+
+    def __init__(self, *, sigma: float, scale: float) -> None:
+        self.scale = float(scale)
+        super().__init__(sigma=sigma)
+
+    def model(self):
+        m = super().model()
+        m.geom_friction[:, 0] *= self.scale
+        return m
+
+
+class Frictions(qg.QuadrupedGap):
+    """``quadruped-gap`` whose rollouts run once under each friction scale: rollout ``k`` of a batch is
+    rows ``k·M … k·M+M−1`` of the signals, one per scale; ``q``, ``φ`` the mean over them."""
+
+    def __init__(self, *, sigma: float, scales) -> None:
+        super().__init__(sigma=sigma)
+        self.scales = tuple(float(x) for x in scales)
+        if 1.0 not in self.scales:
+            raise ValueError("the friction scales must include 1 (the task's own friction)")
+        self._tasks = [self if x == 1.0 else _Scaled(sigma=sigma, scale=x) for x in self.scales]
+
+    def execute(self, traj, *, threads: int = 1):
+        runs = [qg.QuadrupedGap.execute(t, traj, threads=threads) for t in self._tasks]
+        M = len(runs)
+        signals = {k: np.stack([r[0][k] for r in runs], axis=1).reshape(-1, *runs[0][0][k].shape[1:])
+                   for k in runs[0][0]}
+        ok = np.stack([r[1] for r in runs], axis=1).reshape(-1, M).all(axis=1)
+        return signals, ok
+
+    def cost(self, s):
+        M = len(self.scales)
+        q, phi = self._cost(s)
+        K = q.shape[0] // M
+        return q.reshape(K, M, -1).mean(axis=1), phi.reshape(K, M).mean(axis=1)
+
+    def metrics(self, s):
+        M = len(self.scales)
+        m = self._cost.metrics(s)
+        nominal = self.scales.index(1.0)
+        return {k: v.reshape(-1, M)[:, nominal] for k, v in m.items()}
+
+
 def main(argv: list[str]) -> int:
     if not argv or "=" in argv[0]:
         print(__doc__, file=sys.stderr)
@@ -120,10 +168,15 @@ def main(argv: list[str]) -> int:
                              f"variants: {', '.join(VARIANT)}")
     n_starts, spread = var["starts"].split(":")
     window, weight = var["speed_window"].split(":")
-    changed = var != VARIANT
+    frictions = [float(x) for x in var.pop("frictions").split(",")]
+    changed = var != {k: v for k, v in VARIANT.items() if k != "frictions"}
+    if changed and frictions != [1.0]:
+        raise SystemExit("frictions= does not combine with starts=, dist_cap= or speed_window=")
     for seed in map(int, run["seeds"].split(",")):
         t0 = time.time()
-        if changed:
+        if frictions != [1.0]:
+            task = Frictions(sigma=float(run["sigma"]), scales=frictions)
+        elif changed:
             M, dx = int(n_starts), float(spread)
             if M < 1 or M % 2 == 0:
                 raise SystemExit(f"starts=M:DX needs an odd M (the nominal start in the middle), got {M}")

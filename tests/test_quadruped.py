@@ -188,6 +188,27 @@ def test_exploration_variants_of_the_sweep_script():
     assert not np.allclose(want, ref.phi)
 
 
+def test_the_friction_variant_of_the_sweep_script_is_the_mean_over_its_frictions():
+    """``frictions=``: each rollout's cost is the mean of its costs under each friction scale (each a
+    task whose geoms' sliding friction is scaled), its metrics those at the task's own friction."""
+    sw = _sweep_module()
+    base = registry.make("quadruped-gap")
+    p = rollout_params(base, run_seed=3, update=0, theta=base.initial_theta(), sigma=base.sigma0(),
+                       noise_mode="rollout", indices=[-1, 0, 1])
+    ref = base.rollout(p)
+    scales = (0.75, 1.0, 1.25)
+    both = sw.Frictions(sigma=90.0, scales=scales).rollout(p)
+    singles = [ref if x == 1.0 else sw._Scaled(sigma=90.0, scale=x).rollout(p) for x in scales]
+    assert sw._Scaled(sigma=90.0, scale=1.25).model().geom_friction[0, 0] == 1.25 * base.model().geom_friction[0, 0]
+    assert not np.allclose(singles[0].phi, singles[2].phi)  # the frictions change the outcome
+    np.testing.assert_allclose(both.q, np.mean([b.q for b in singles], axis=0), rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(both.phi, np.mean([b.phi for b in singles], axis=0), rtol=1e-12, atol=1e-9)
+    for k in ref.metrics:
+        np.testing.assert_array_equal(both.metrics[k], ref.metrics[k])
+    with pytest.raises(ValueError, match="include 1"):
+        sw.Frictions(sigma=90.0, scales=(0.9, 1.1))
+
+
 def test_abduction_damping_is_the_other_joints_unless_set(monkeypatch):
     from tasks import quadruped_model as qm
 
