@@ -53,6 +53,17 @@ RUN = {"seeds": "0,1,2,3,4", "U": "150", "K": "10", "reuse": "5", "h": "10", "an
 VARIANT = {"starts": "1:0", "dist_cap": "inf", "speed_window": "0:0", "frictions": "1"}
 
 
+def _mean_rows(q: np.ndarray, phi: np.ndarray, M: int) -> tuple[np.ndarray, np.ndarray]:
+    """``q (K·M,N)``, ``φ (K·M,)`` of M rows per rollout → each rollout's mean over its rows."""
+    K = q.shape[0] // M
+    return q.reshape(K, M, -1).mean(axis=1), phi.reshape(K, M).mean(axis=1)
+
+
+def _row_of(metrics: dict, M: int, i: int) -> dict:
+    """Each metric of M rows per rollout → its value on row ``i`` of every rollout."""
+    return {k: v.reshape(-1, M)[:, i] for k, v in metrics.items()}
+
+
 class Variant(qg.QuadrupedGap):
     """``quadruped-gap`` with the table's changes that are not constants of the task (module docstring).
 
@@ -89,15 +100,12 @@ class Variant(qg.QuadrupedGap):
             speed = np.linalg.norm(s["trunk_vel"], axis=-1)
             phi = (phi - qg.W_FINAL_SPEED * np.maximum(0.0, speed[:, -1] - qg.SPEED_FREE)
                    + self.speed_weight * speed[:, -self.speed_window:].mean(axis=1))
-        K = q.shape[0] // M
-        return q.reshape(K, M, -1).mean(axis=1), phi.reshape(K, M).mean(axis=1)
+        return _mean_rows(q, phi, M)
 
     def metrics(self, s):
-        M = len(self.offsets)
         m = self._cost.metrics(s)
         m["jump_distance"] = m["jump_distance"] - s["dx"]
-        nominal = self.offsets.index(0.0)
-        return {k: v.reshape(-1, M)[:, nominal] for k, v in m.items()}
+        return _row_of(m, len(self.offsets), self.offsets.index(0.0))
 
 
 class _Scaled(qg.QuadrupedGap):
@@ -134,16 +142,10 @@ class Frictions(qg.QuadrupedGap):
         return signals, ok
 
     def cost(self, s):
-        M = len(self.scales)
-        q, phi = self._cost(s)
-        K = q.shape[0] // M
-        return q.reshape(K, M, -1).mean(axis=1), phi.reshape(K, M).mean(axis=1)
+        return _mean_rows(*self._cost(s), len(self.scales))
 
     def metrics(self, s):
-        M = len(self.scales)
-        m = self._cost.metrics(s)
-        nominal = self.scales.index(1.0)
-        return {k: v.reshape(-1, M)[:, nominal] for k, v in m.items()}
+        return _row_of(self._cost.metrics(s), len(self.scales), self.scales.index(1.0))
 
 
 def main(argv: list[str]) -> int:

@@ -4,6 +4,7 @@ turn them into the report (a JSON-able dict), the table and the scaling plot."""
 from __future__ import annotations
 
 import logging
+import math
 import os
 import platform
 import statistics
@@ -247,8 +248,8 @@ def targets(rep: dict) -> list[dict]:
         best = max(p["absorb_per_s_cpu"] for p in caps if p.get("rollouts_per_result", 1) == pw)
         add(f"learner absorbs rollouts/s, {pw} per result message (its CPU)", best, ">= 20000", best >= 20000)
         whole = max((p["absorb_per_s_thread"] for p in caps if p.get("rollouts_per_result", 1) == pw
-                     and p.get("absorb_per_s_thread", float("nan")) == p.get("absorb_per_s_thread")),
-                    default=float("nan"))  # (a NaN, a point whose second run failed, left out)
+                     and math.isfinite(p.get("absorb_per_s_thread", math.nan))),
+                    default=math.nan)  # (a point whose second run failed is left out)
         add(f"the same, the learner thread's whole CPU ({pw} per result message)", whole, ">= 20000", whole >= 20000)
     w = rep.get("work", {})
     if w:

@@ -1152,8 +1152,6 @@ class _ResultQueue(queue.Queue):
             self.bytes -= sum(item[2] for item in items)
 
 
-
-
 class _Bucket:
     """A token bucket: ``rate`` tokens per second up to ``burst``, plus credits (thread-safe: the
     Zenoh callback takes, the learner thread credits)."""
